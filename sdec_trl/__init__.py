@@ -1,0 +1,23 @@
+"""sdec-trl: Spectral Dynamics Embedding Control (SDEC) as a TorchRL modular pipeline.
+
+The public API re-exports what users name most: the control-problem abstraction
+(:class:`ControlSystem`, :func:`make_system`) and the batched environment (:func:`make_env`).
+Importing the package registers the ``sdec_trl/...`` gymnasium environments.
+"""
+
+from sdec_trl.envs import ControlEnv, ControlSystemGymEnv, make_env, register_gym_envs
+from sdec_trl.systems import SYSTEMS, ControlSystem, make_system
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "SYSTEMS",
+    "ControlEnv",
+    "ControlSystem",
+    "ControlSystemGymEnv",
+    "__version__",
+    "make_env",
+    "make_system",
+]
+
+register_gym_envs()

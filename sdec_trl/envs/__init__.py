@@ -1,0 +1,6 @@
+"""Environments: the batched TorchRL :class:`ControlEnv` and the gymnasium adapter."""
+
+from sdec_trl.envs.control_env import ControlEnv, make_env
+from sdec_trl.envs.gym import GYM_IDS, ControlSystemGymEnv, register_gym_envs
+
+__all__ = ["GYM_IDS", "ControlEnv", "ControlSystemGymEnv", "make_env", "register_gym_envs"]

@@ -1,0 +1,96 @@
+"""Planar quadrotor hover (``quadrotor2d``).
+
+See ../shared/SYSTEMS.md. State ``[px, px_dot, pz, pz_dot, theta, theta_dot]``; two rotors with
+thrust ``T_i = 0.075 clip(a_i, -1, 1) + 0.075`` in ``[0, 0.15]`` N; one RK4 step per control step.
+The goal is to hover at ``px = 0, pz = 0.5``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from sdec_trl.systems._math import rk4
+from sdec_trl.systems.base import ControlSystem
+
+MASS = 0.027
+GRAVITY = 10.0
+IYY = 1.4e-5
+ARM = 0.025
+THRUST_SCALE = 0.075
+DT = 0.008
+HOVER_HEIGHT = 0.5
+HOVER_ACTION = (MASS * GRAVITY / 2 - THRUST_SCALE) / THRUST_SCALE  # T1 = T2 = m g / 2
+
+
+def thrusts(action):
+    return THRUST_SCALE * action + THRUST_SCALE
+
+
+def _derivative(x, thrust):
+    _, px_dot, _, pz_dot, theta, theta_dot = x.unbind(-1)
+    t1, t2 = thrust.unbind(-1)
+    total = t1 + t2
+    px_ddot = total * torch.sin(theta) / MASS
+    pz_ddot = total * torch.cos(theta) / MASS - GRAVITY
+    theta_ddot = ARM * (t2 - t1) / (2.0 * IYY)
+    return torch.stack([px_dot, px_ddot, pz_dot, pz_ddot, theta_dot, theta_ddot], -1)
+
+
+def dynamics(state, action):
+    return rk4(_derivative, state, thrusts(action), DT, 1)
+
+
+def reward(state, action):
+    return -(state[..., 0] ** 2 + (state[..., 2] - HOVER_HEIGHT) ** 2)
+
+
+def observe(state):
+    px, px_dot, pz, pz_dot, theta, theta_dot = state.unbind(-1)
+    return torch.stack([px, px_dot, pz, pz_dot, torch.cos(theta), torch.sin(theta), theta_dot], -1)
+
+
+def sample_initial_state(batch_size, generator):
+    dev = generator.device
+    base = torch.tensor([0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0], device=dev)
+    scale = torch.tensor([0.1, 0.01, 0.1, 0.01, 0.1, 0.01], device=dev)
+    return base + torch.rand(batch_size, 6, generator=generator, device=dev) * scale
+
+
+def failed(state):
+    return (
+        (state[..., 0].abs() >= 2.0)
+        | (state[..., 2].abs() >= 3.0)
+        | (state[..., 4].abs() >= math.radians(85.0))
+    )
+
+
+def make_quadrotor2d(sigma: float = 0.0, terminate: bool = False) -> ControlSystem:
+    """The planar quadrotor hover with noise ``sigma * dt`` on ``px``, ``pz`` and ``theta``.
+
+    Args:
+        sigma: noise level (``std = sigma * dt``).
+        terminate: end episodes when ``|px| >= 2``, ``|pz| >= 3`` or ``|theta| >= 85`` degrees.
+    """
+    return ControlSystem(
+        name="quadrotor2d",
+        description="planar quadrotor hover at px = 0, pz = 0.5",
+        state_dim=6,
+        action_dim=2,
+        dynamics=dynamics,
+        reward=reward,
+        observe=observe,
+        sample_initial_state=sample_initial_state,
+        action_low=[-1.0, -1.0],
+        action_high=[1.0, 1.0],
+        noise_std=[sigma * DT, 0.0, sigma * DT, 0.0, sigma * DT, 0.0],
+        horizon=180,
+        dt=DT,
+        gamma=0.99,
+        termination=failed if terminate else None,
+        observation_low=[-2.0, -5.0, -3.0, -5.0, -1.0, -1.0, -10.0],
+        observation_high=[2.0, 5.0, 3.0, 5.0, 1.0, 1.0, 10.0],
+        target_state=[0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0],
+        target_action=[HOVER_ACTION, HOVER_ACTION],
+    )

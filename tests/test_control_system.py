@@ -1,0 +1,146 @@
+"""A user's ControlSystem from plain torch functions, and its validation at construction."""
+
+import pytest
+import torch
+
+from sdec_trl import ControlSystem, make_env
+
+
+def f(s, a):
+    pos, vel = s.unbind(-1)
+    vel = vel + 0.1 * (a[..., 0] - 0.5 * vel)
+    return torch.stack([pos + 0.1 * vel, vel], -1)
+
+
+def r(s, a):
+    return -(s[..., 0] ** 2) - 0.01 * a[..., 0] ** 2
+
+
+def s0(batch_size, generator):
+    return torch.rand(batch_size, 2, generator=generator, device=generator.device) - 0.5
+
+
+def build(**over):
+    kw = dict(
+        name="mass",
+        state_dim=2,
+        action_dim=1,
+        dynamics=f,
+        reward=r,
+        sample_initial_state=s0,
+        action_low=[-1.0],
+        action_high=[1.0],
+        noise_std=[0.0, 0.01],
+        horizon=50,
+        dt=0.1,
+    )
+    kw.update(over)
+    return ControlSystem(**kw)
+
+
+def test_user_system_runs_in_batched_env():
+    system = build()
+    assert system.obs_dim == 2
+    env = make_env(system, num_envs=32, seed=0)
+    roll = env.rollout(50)
+    assert roll.shape == (32, 50)
+    assert roll["next", "truncated"][:, -1].all()
+    # the reward is the user's reward on the pre-step state and the clipped action
+    torch.testing.assert_close(
+        roll["next", "reward"][..., 0], r(roll["state"], roll["action"].clamp(-1, 1))
+    )
+
+
+def test_user_system_is_differentiable_in_the_action():
+    system = build()
+    a = torch.zeros(3, 1, requires_grad=True)
+    system.dynamics(torch.zeros(3, 2), a)[:, 1].sum().backward()
+    torch.testing.assert_close(a.grad, torch.full((3, 1), 0.1))
+
+
+@pytest.mark.parametrize(
+    "over,match",
+    [
+        (
+            dict(dynamics=lambda s, a: s[..., :1]),
+            r"dynamics\(state, action\) returned shape \(3, 1\); expected \(3, 2\) = \(batch, state_dim\)",
+        ),
+        (
+            dict(dynamics=lambda s, a: s.double()),
+            r"dynamics\(state, action\) returned dtype torch.float64.*expected torch.float32",
+        ),
+        (dict(dynamics=lambda s, a: s / 0.0), r"dynamics\(state, action\) returned non-finite"),
+        (
+            dict(dynamics=lambda s, a: s.numpy()),
+            r"dynamics\(state, action\) must return a torch.Tensor",
+        ),
+        (
+            dict(reward=lambda s, a: s.sum(-1, keepdim=True)),
+            r"reward\(state, action\) returned shape \(3, 1\); expected \(3,\) = \(batch,\)",
+        ),
+        (
+            dict(observe=lambda s: s.sum(-1)),
+            r"observe\(state\) returned \(3,\).*expected shape \(3, obs_dim\)",
+        ),
+        (
+            dict(sample_initial_state=lambda b, g: torch.zeros(b, 3)),
+            r"sample_initial_state\(batch_size, generator\) returned shape \(3, 3\); expected \(3, 2\)",
+        ),
+        (dict(action_low=[-1.0, -1.0]), r"action_low must have length 1"),
+        (dict(action_high=[1.0, 1.0, 1.0]), r"action_high must have length 1"),
+        (dict(action_low=[2.0]), r"action_low must be below action_high"),
+        (dict(noise_std=[0.1]), r"noise_std must have length 2"),
+        (dict(noise_std=[0.1, -0.1]), r"noise_std must be non-negative"),
+        (dict(horizon=0), r"horizon must be an integer >= 1"),
+        (dict(dt=0.0), r"dt must be a positive finite number"),
+        (dict(gamma=1.0), r"gamma must lie in \(0, 1\)"),
+        (dict(state_dim=0), r"state_dim must be a positive integer"),
+        (dict(dynamics=None), r"dynamics must be callable"),
+        (dict(termination=lambda s: s[..., 0] > 0.4), None),
+        (
+            dict(termination=lambda s: s[..., 0]),
+            r"termination\(next_state\) returned shape \(3,\) and dtype torch.float32; expected a torch.bool tensor",
+        ),
+        (
+            dict(termination_reward=-10.0),
+            r"termination_reward was given without a termination function",
+        ),
+        (dict(target_state=[0.0, 0.0]), r"target_state and target_action must be given together"),
+        (
+            dict(observation_low=[0.0], observation_high=[1.0]),
+            r"observation_low must have length 2",
+        ),
+    ],
+)
+def test_validation_errors_name_the_function_and_expected_shape(over, match):
+    if match is None:  # a valid boolean termination builds fine
+        assert build(**over).has_termination
+        return
+    with pytest.raises(ValueError, match=match):
+        build(**over)
+
+
+def test_env_raises_on_non_finite_state():
+    def blowup(s, a):
+        return s * 1e30 * 1e30
+
+    system = build()  # valid at the probe
+    system._dynamics = blowup  # a user function that only misbehaves later
+    env = make_env(system, num_envs=4, seed=0)
+    td = env.reset()
+    td["action"] = torch.zeros(4, 1)
+    with pytest.raises(
+        ValueError,
+        match=r"next state .* of system 'mass' is not finite at env indices \[0, 1, 2, 3\]",
+    ):
+        env.step(td)
+
+
+def test_env_raises_on_non_finite_action():
+    env = make_env(build(), num_envs=2, seed=0)
+    td = env.reset()
+    td["action"] = torch.tensor([[0.0], [float("nan")]])
+    with pytest.raises(
+        ValueError, match=r"not finite at env indices \[1\].*action itself was not finite"
+    ):
+        env.step(td)

@@ -1,0 +1,166 @@
+"""The four benchmark systems: physics sanity and agreement with gymnasium."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from sdec_trl import make_env, make_system
+from sdec_trl.systems import pendubot, quadrotor2d
+
+from .conftest import SYSTEM_NAMES
+
+
+# gymnasium returns float32 observations and squares a float32 torque: 1e-6 is float32 rounding
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-6), (torch.float32, 2e-3)])
+def test_pendulum_reproduces_gymnasium_pendulum_v1(dtype, tol):
+    ref = gym.make("Pendulum-v1").unwrapped
+    obs_ref, _ = ref.reset(seed=123)
+    env = make_env("pendulum", num_envs=1, sigma=0.0, seed=0, dtype=dtype)
+    start = torch.as_tensor(ref.state, dtype=dtype)[None]
+    td = env.reset(env.reset().set("state", start), set_state=True)
+    np.testing.assert_allclose(td["observation"][0].numpy(), obs_ref, atol=tol)
+    rng = np.random.default_rng(0)
+    for t in range(200):
+        a = rng.uniform(-2.5, 2.5, size=(1,)).astype(np.float32)  # also outside the box
+        obs_ref, r_ref, _term, _trunc, _ = ref.step(a)
+        td["action"] = torch.as_tensor(a, dtype=dtype)[None]
+        td = env.step(td)
+        nxt = td["next"]
+        np.testing.assert_allclose(nxt["observation"][0].numpy(), obs_ref, atol=tol, rtol=tol)
+        np.testing.assert_allclose(nxt["reward"].item(), r_ref, atol=tol, rtol=tol)
+        assert not nxt["terminated"].item()
+        assert nxt["truncated"].item() == (t == 199)
+        td = td["next"].clone()
+
+
+def test_pendulum_start_distribution_matches_gymnasium():
+    system = make_system("pendulum")
+    s = system.sample_initial_state(20000, torch.Generator().manual_seed(0), dtype=torch.float64)
+    assert s[:, 0].abs().max() <= math.pi and s[:, 1].abs().max() <= 1.0
+    # uniform on [-pi, pi] x [-1, 1]: variances pi^2/3 and 1/3
+    np.testing.assert_allclose(s.var(0).numpy(), [math.pi**2 / 3, 1 / 3], rtol=0.03)
+
+
+def test_pendubot_conserves_energy_without_torque():
+    system = make_system("pendubot", sigma=0.0)
+    x = torch.tensor(
+        [[math.pi / 2 + 0.4, 0.3, 0.0, 0.0], [math.pi / 2 - 0.2, -0.5, 1.0, -2.0]],
+        dtype=torch.float64,
+    )
+    e0 = pendubot.mechanical_energy(x)
+    u = torch.zeros(2, 1, dtype=torch.float64)
+    swing = 0.0
+    for _ in range(40):  # 2 seconds
+        x = system.dynamics(x, u)
+        swing = max(swing, float((pendubot.mechanical_energy(x) - e0).abs().max()))
+    # RK4 with 4 sub-steps: a drift of a few 1e-9 on energies of about 0.15 J over 2 s
+    assert swing < 1e-7
+    # the motion is not trivial: the arm really moved
+    assert (x[:, 0] - math.pi / 2).abs().min() > 0.05
+
+
+def test_pendubot_energy_check_would_catch_a_wrong_integrator():
+    """One explicit Euler step per control step visibly breaks energy conservation."""
+    x = torch.tensor([[math.pi / 2 + 0.4, 0.3, 0.0, 0.0]], dtype=torch.float64)
+    e0 = pendubot.mechanical_energy(x)
+    tau = torch.zeros(1, dtype=torch.float64)
+    for _ in range(40):
+        x = x + pendubot.DT * pendubot._derivative(x, tau)
+    assert float((pendubot.mechanical_energy(x) - e0).abs()) > 1e-4
+
+
+@pytest.mark.parametrize(
+    "name,state",
+    [
+        ("pendubot", [math.pi / 2, 0.0, 0.0, 0.0]),
+        ("pendubot", [-math.pi / 2, 0.0, 0.0, 0.0]),
+        ("cartpole", [0.0, 0.0, math.pi, 0.0]),
+        ("cartpole", [1.0, 0.0, 0.0, 0.0]),
+        ("pendulum", [0.0, 0.0]),
+    ],
+)
+def test_equilibria_are_equilibria(name, state):
+    system = make_system(name)
+    x = torch.tensor([state], dtype=torch.float64)
+    u = torch.zeros(1, system.action_dim, dtype=torch.float64)
+    for _ in range(system.horizon):
+        x = system.dynamics(x, u)
+    np.testing.assert_allclose(x[0].numpy(), state, atol=1e-9)
+
+
+def test_quadrotor_hovers_at_level_attitude_with_half_weight_thrusts():
+    system = make_system("quadrotor2d")
+    a = torch.full((1, 2), quadrotor2d.HOVER_ACTION, dtype=torch.float64)
+    t = quadrotor2d.thrusts(a)
+    np.testing.assert_allclose(t.numpy(), [[0.135, 0.135]], rtol=1e-12)  # m g / 2 each
+    x0 = torch.tensor([[0.3, 0.0, 0.7, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    x = x0
+    for _ in range(system.horizon):
+        x = system.dynamics(x, a)
+    np.testing.assert_allclose(x.numpy(), x0.numpy(), atol=1e-9)
+    # and a thrust imbalance does rotate it
+    tilt = system.dynamics(x0, torch.tensor([[0.7, 0.9]], dtype=torch.float64))
+    assert tilt[0, 5] > 0
+
+
+@pytest.mark.parametrize("name", SYSTEM_NAMES)
+@pytest.mark.parametrize("sigma", [1.0, 2.5])
+def test_noise_std_is_sigma_dt_on_listed_coordinates(name, sigma):
+    listed = {"pendulum": [1], "pendubot": [2, 3], "cartpole": [3], "quadrotor2d": [0, 2, 4]}
+    env = make_env(name, num_envs=20000, sigma=sigma, seed=3, dtype=torch.float64)
+    td = env.reset()
+    td["action"] = env.action_spec.rand()
+    mean = env.system.dynamics(td["state"], td["action"])
+    nxt = env.step(td)["next", "state"]
+    eps = nxt - mean
+    expected = torch.zeros(env.system.state_dim, dtype=torch.float64)
+    expected[listed[name]] = sigma * env.system.dt
+    std = eps.std(0)
+    # relative standard error of a std estimate from n samples is 1/sqrt(2n) = 0.5%
+    np.testing.assert_allclose(std.numpy(), expected.numpy(), rtol=0.03, atol=1e-12)
+    np.testing.assert_allclose(eps.mean(0).numpy(), 0.0, atol=4 * sigma * env.system.dt / 100)
+
+
+@pytest.mark.parametrize("name", SYSTEM_NAMES)
+def test_sigma_zero_is_deterministic(name):
+    env_a = make_env(name, num_envs=16, sigma=0.0, seed=1)
+    env_b = make_env(name, num_envs=16, sigma=0.0, seed=2)
+    td = env_a.reset()
+    td["action"] = env_a.action_spec.rand()
+    out_a = env_a.step(td.clone())["next", "state"]
+    out_b = env_b.step(td.clone())["next", "state"]
+    torch.testing.assert_close(out_a, out_b, rtol=0, atol=0)
+    torch.testing.assert_close(out_a, env_a.system.dynamics(td["state"], td["action"]))
+
+
+def test_reward_uses_clipped_action():
+    system = make_system("pendubot")
+    s = system.sample_initial_state(4, torch.Generator().manual_seed(0))
+    a = torch.full((4, 1), 5.0)
+    torch.testing.assert_close(system.reward(s, a), system.reward(s, torch.ones(4, 1)))
+    torch.testing.assert_close(system.dynamics(s, a), system.dynamics(s, torch.ones(4, 1)))
+
+
+def test_make_system_errors():
+    with pytest.raises(ValueError, match=r"unknown system 'acrobot'.*pendulum"):
+        make_system("acrobot")
+    with pytest.raises(ValueError, match="sigma must be a finite number >= 0"):
+        make_system("pendulum", sigma=-1.0)
+    with pytest.raises(ValueError, match="invalid options"):
+        make_system("pendulum", terminate=True)
+
+
+def test_optional_termination():
+    system = make_system("pendubot", terminate=True)
+    s = torch.tensor([[0.5, 0.0, 0.0, 0.0], [-0.1, 0.0, 0.0, 0.0], [3.2, 0.0, 0.0, 0.0]])
+    assert system.is_failure(s).tolist() == [False, True, True]
+    quad = make_system("quadrotor2d", terminate=True)
+    s = torch.zeros(4, 6)
+    s[1, 0] = 2.0
+    s[2, 2] = -3.1
+    s[3, 4] = math.radians(86)
+    assert quad.is_failure(s).tolist() == [False, True, True, True]
+    assert not make_system("quadrotor2d").has_termination
