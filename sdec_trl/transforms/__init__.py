@@ -1,0 +1,7 @@
+"""Spectral dynamics embeddings as TorchRL transforms, and the kernel maths behind them."""
+
+from sdec_trl.transforms.nystrom import NystromFeatures
+from sdec_trl.transforms.random_fourier import RandomFourierFeatures
+from sdec_trl.transforms.spectral import SpectralFeatures
+
+__all__ = ["NystromFeatures", "RandomFourierFeatures", "SpectralFeatures"]

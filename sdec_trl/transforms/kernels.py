@@ -1,0 +1,196 @@
+r"""The kernel maths of the spectral dynamics embedding, written once.
+
+Notation of the paper (section "Spectral Dynamics Embedding"), with the noise scale ``sigma`` of
+the lemmas written here as the kernel ``bandwidth``:
+
+- the Gaussian transition ``P(s' | s, a) = N(s'; f(s, a), bandwidth^2 I)`` (eq. ``transition``);
+- ``g_alpha(z) = exp(alpha^2 |z|^2 / (2 (1 - alpha^2) bandwidth^2))`` and the feature scale
+  ``g_alpha(z) / alpha^d`` of Lemma "Bochner linear representation" (``d`` the width of ``z``);
+  for ``alpha = 0`` the scale is 1, the plain random-feature decomposition of Ren et al. 2022;
+- ``p_alpha(s') = alpha^d / (2 pi bandwidth^2)^{d/2} exp(-|alpha s'|^2 / (2 bandwidth^2))``, the
+  Gaussian of standard deviation ``bandwidth / alpha`` the lemma factors out;
+- ``k_alpha(x, x') = exp(-(1 - alpha^2) |x - x'|^2 / (2 bandwidth^2))``, the kernel of Lemma
+  "Mercer linear representation" and of the Nystrom features.
+
+Every feature class and every test calls these functions; nothing else re-derives them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+Tensor = torch.Tensor
+
+__all__ = [
+    "check_alpha",
+    "check_bandwidth",
+    "feature_scale",
+    "gaussian_kernel",
+    "k_alpha",
+    "log_feature_scale",
+    "log_p_alpha",
+    "needs_graph",
+    "sample_p_alpha",
+    "squared_distances",
+    "top_eigenpairs",
+]
+
+
+def check_alpha(alpha) -> float:
+    """Validates the factorisation scale ``alpha`` in ``[0, 1)``."""
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0.0 <= alpha < 1.0:
+        raise ValueError(f"alpha must lie in [0, 1), got {alpha!r}.")
+    return float(alpha)
+
+
+def check_bandwidth(bandwidth) -> float:
+    """Validates the kernel bandwidth (a positive finite number)."""
+    if (
+        isinstance(bandwidth, bool)
+        or not isinstance(bandwidth, (int, float))
+        or not math.isfinite(bandwidth)
+        or bandwidth <= 0
+    ):
+        raise ValueError(f"bandwidth must be a positive finite number, got {bandwidth!r}.")
+    return float(bandwidth)
+
+
+def needs_graph(*tensors: Tensor) -> bool:
+    """Whether autograd records an operation on ``tensors`` (else in-place updates are safe)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def squared_distances(x: Tensor, y: Tensor) -> Tensor:
+    """Pairwise squared Euclidean distances ``|x_i - y_j|^2``, shape ``[*B, n, m]``.
+
+    Uses ``|x|^2 + |y|^2 - 2 x.y`` (one matrix product), clamped at zero; differentiable
+    everywhere, unlike ``torch.cdist`` at coincident points. Without autograd the large
+    ``[n, m]`` matrix is updated in place (a Gram matrix of 8192 landmarks is 512 MB).
+    """
+    xx = (x * x).sum(-1, keepdim=True)
+    yy = (y * y).sum(-1).unsqueeze(-2)
+    prod = x @ y.transpose(-1, -2)
+    if needs_graph(x, y):
+        return (xx + yy - 2.0 * prod).clamp_min(0.0)
+    return prod.mul_(-2.0).add_(xx).add_(yy).clamp_min_(0.0)
+
+
+def gaussian_kernel(x: Tensor, y: Tensor, bandwidth: float) -> Tensor:
+    """Gaussian kernel matrix ``exp(-|x_i - y_j|^2 / (2 bandwidth^2))``."""
+    sq = squared_distances(x, y)
+    if needs_graph(x, y):
+        return torch.exp(sq * (-0.5 / bandwidth**2))
+    return sq.mul_(-0.5 / bandwidth**2).exp_()
+
+
+def k_alpha(x: Tensor, y: Tensor, alpha: float, bandwidth: float) -> Tensor:
+    """The Mercer kernel ``k_alpha(x, y) = exp(-(1 - alpha^2) |x - y|^2 / (2 bandwidth^2))``."""
+    return gaussian_kernel(x, y, bandwidth / math.sqrt(1.0 - alpha**2))
+
+
+def log_feature_scale(z: Tensor, alpha: float, bandwidth: float) -> Tensor:
+    """``log(g_alpha(z) / alpha^d)``, shape ``[*B]`` (zero for ``alpha = 0``)."""
+    if alpha == 0.0:
+        return z.new_zeros(z.shape[:-1])
+    d = z.shape[-1]
+    sq = (z * z).sum(-1)
+    return sq * (alpha**2 / (2.0 * (1.0 - alpha**2) * bandwidth**2)) - d * math.log(alpha)
+
+
+def feature_scale(z: Tensor, alpha: float, bandwidth: float) -> Tensor | None:
+    """``g_alpha(z) / alpha^d`` computed in log space; ``None`` for ``alpha = 0`` (scale 1).
+
+    Raises:
+        OverflowError: when the scale is not representable in ``z``'s dtype (it grows like
+            ``exp(alpha^2 |z|^2 / (2 (1 - alpha^2) bandwidth^2))``), instead of returning inf.
+    """
+    if alpha == 0.0:
+        return None
+    log_scale = log_feature_scale(z, alpha, bandwidth)
+    limit = math.log(torch.finfo(z.dtype).max) - 1.0  # head-room for the cosine/kernel factor
+    worst = log_scale.max() if log_scale.numel() else log_scale.new_zeros(())
+    if bool(worst > limit) or not bool(torch.isfinite(worst)):
+        norm = float(z.detach().norm(dim=-1).max())
+        raise OverflowError(
+            f"the feature scale g_alpha(z) / alpha^d = exp({float(worst):.1f}) overflows "
+            f"{z.dtype} (|z| up to {norm:.3g}, alpha = {alpha}, bandwidth = {bandwidth}); "
+            f"use a smaller alpha, a larger bandwidth, or float64."
+        )
+    return torch.exp(log_scale)
+
+
+def log_p_alpha(s: Tensor, alpha: float, bandwidth: float) -> Tensor:
+    """``log p_alpha(s)``: ``N(0, (bandwidth / alpha)^2 I)`` as written in the Bochner lemma."""
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"p_alpha is defined for alpha in (0, 1), got {alpha!r}.")
+    d = s.shape[-1]
+    return (
+        d * math.log(alpha)
+        - 0.5 * d * math.log(2.0 * math.pi * bandwidth**2)
+        - (alpha**2) * (s * s).sum(-1) / (2.0 * bandwidth**2)
+    )
+
+
+def sample_p_alpha(
+    n: int, d: int, alpha: float, bandwidth: float, generator: torch.Generator, dtype=torch.float64
+) -> Tensor:
+    """``n`` draws from ``p_alpha`` in ``R^d`` (standard deviation ``bandwidth / alpha``)."""
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"p_alpha is defined for alpha in (0, 1), got {alpha!r}.")
+    return torch.randn(n, d, generator=generator, dtype=dtype) * (bandwidth / alpha)
+
+
+def top_eigenpairs(
+    matrix: Tensor,
+    k: int,
+    *,
+    method: str = "auto",
+    oversample: int | None = None,
+    power_iterations: int = 2,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor]:
+    """The ``k`` largest eigenpairs of a symmetric PSD matrix, in decreasing order.
+
+    ``"exact"`` is ``torch.linalg.eigh`` (``O(n^3)``: about 1.5 s at ``n = 2048`` on two cores,
+    minutes at ``n = 8192``). ``"randomized"`` is a randomized subspace iteration (Halko,
+    Martinsson and Tropp 2011, Alg. 4.4 + 5.3): ``O(n^2 (k + p))`` per pass, seconds at
+    ``n = 8192`` for a few hundred eigenpairs; the leading eigenpairs of a Gaussian Gram matrix
+    (fast spectral decay) come out to near machine precision. ``"auto"`` picks ``"exact"`` for
+    ``n <= 2048`` or when ``k + p`` exceeds ``n / 2``, and ``"randomized"`` otherwise.
+
+    Args:
+        matrix: ``[n, n]`` symmetric positive semi-definite (float64 recommended).
+        k: number of eigenpairs, ``1 <= k <= n``.
+        method: ``"auto"``, ``"exact"`` or ``"randomized"``.
+        oversample: extra columns of the randomized sketch (default ``max(32, k // 2)``).
+        power_iterations: passes of subspace iteration (randomized only).
+        generator: the random generator of the sketch (randomized only).
+
+    Returns:
+        ``(eigenvalues [k], eigenvectors [n, k])``.
+    """
+    n = matrix.shape[-1]
+    if matrix.dim() != 2 or matrix.shape[0] != n:
+        raise ValueError(f"matrix must be square, got shape {tuple(matrix.shape)}.")
+    if not 1 <= k <= n:
+        raise ValueError(f"k must lie in [1, {n}], got {k}.")
+    p = max(32, k // 2) if oversample is None else int(oversample)
+    if method == "auto":
+        method = "exact" if (n <= 2048 or 2 * (k + p) > n) else "randomized"
+    if method == "exact":
+        vals, vecs = torch.linalg.eigh(matrix)
+        return vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+    if method != "randomized":
+        raise ValueError(f"method must be 'auto', 'exact' or 'randomized', got {method!r}.")
+    width = min(n, k + p)
+    sketch = torch.randn(n, width, generator=generator, dtype=matrix.dtype, device=matrix.device)
+    basis = torch.linalg.qr(matrix @ sketch).Q
+    for _ in range(power_iterations):
+        basis = torch.linalg.qr(matrix @ basis).Q
+    small = basis.transpose(-1, -2) @ (matrix @ basis)
+    small = 0.5 * (small + small.transpose(-1, -2))
+    vals, vecs = torch.linalg.eigh(small)
+    vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+    return vals, basis @ vecs

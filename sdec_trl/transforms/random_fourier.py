@@ -1,0 +1,110 @@
+"""Random Fourier features: the Bochner truncation ``psi_rf`` (Algorithm 2, eq. ``alg_phi_rf_defn``)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from sdec_trl.systems import ControlSystem
+from sdec_trl.transforms.kernels import feature_scale, needs_graph
+from sdec_trl.transforms.spectral import SpectralFeatures
+
+__all__ = ["RandomFourierFeatures"]
+
+
+class RandomFourierFeatures(SpectralFeatures):
+    r"""Random Fourier spectral dynamics embedding ``phi_rf(s, a) = [psi_rf(s, a), r(s, a)]``.
+
+    The finite truncation of Lemma "Bochner linear representation" (paper, Algorithm 2,
+    eq. ``alg_phi_rf_defn``): with ``z = obs(f(s, a))`` of width ``d``,
+    ``omega_i ~ N(0, bandwidth^-2 I_d)`` and ``b_i ~ U[0, 2 pi]`` (``i = 1..m``),
+
+    .. math::
+
+        \psi_i(s, a) = \frac{g_\alpha(z)}{\alpha^d}
+            \cos\Big(\frac{\omega_i^\top z}{\sqrt{1 - \alpha^2}} + b_i\Big),
+        \qquad g_\alpha(z) = \exp\Big(\frac{\alpha^2 |z|^2}{2 (1 - \alpha^2)\, \mathrm{bw}^2}\Big),
+
+    and ``psi_i = cos(omega_i^T z + b_i)`` for ``alpha = 0``. Then
+    ``(2/m) psi(x)^T psi(y) -> exp(-|x - y|^2 / (2 bw^2))`` for ``alpha = 0`` (Rahimi and Recht),
+    and ``(2/m) sum_i psi_i(s, a) mu_i(s')`` with ``mu_i(s') = p_alpha(s') cos(sqrt(1 - alpha^2)
+    omega_i^T s' + b_i)`` converges to the Gaussian transition density ``P(s' | s, a)``.
+
+    The scale ``g_alpha / alpha^d`` is computed in log space; a batch where it would overflow the
+    feature dtype raises an ``OverflowError`` instead of producing inf. The draws ``omega`` and
+    ``b`` are buffers: saved in ``state_dict``, moved by ``.to(device)``, never trained.
+
+    Args:
+        system (ControlSystem): the system (its ``f``, ``r`` and ``obs``).
+        num_features (int): the number ``m`` of random features.
+        bandwidth (float, optional): the kernel bandwidth. Defaults to 1.0.
+        alpha (float, optional): the factorisation scale in ``[0, 1)``. Defaults to 0.0.
+        seed (int, optional): seed of the draws; from the global torch generator if ``None``.
+        dtype (torch.dtype, optional): dtype of the buffers and features. Defaults to float32.
+        in_keys, out_keys, append_reward: see :class:`SpectralFeatures`.
+
+    Examples:
+        >>> import torch
+        >>> from sdec_trl import make_env
+        >>> from sdec_trl.transforms import RandomFourierFeatures
+        >>> from torchrl.envs import TransformedEnv
+        >>> base = make_env("pendulum", num_envs=4, sigma=1.0, seed=0)
+        >>> features = RandomFourierFeatures(base.system, num_features=256, seed=0)
+        >>> env = TransformedEnv(base, features)
+        >>> rollout = env.rollout(10)
+        >>> rollout["next", "features"].shape  # [psi(f(s, a)), r(s, a)] of the action taken
+        torch.Size([4, 10, 257])
+        >>> torch.allclose(rollout["next", "features"][..., -1:], rollout["next", "reward"])
+        True
+    """
+
+    def __init__(
+        self,
+        system: ControlSystem,
+        num_features: int,
+        *,
+        bandwidth: float = 1.0,
+        alpha: float = 0.0,
+        seed: int | None = None,
+        dtype: torch.dtype = torch.float32,
+        in_keys=None,
+        out_keys=None,
+        append_reward: bool = True,
+    ) -> None:
+        super().__init__(
+            system,
+            num_features,
+            bandwidth=bandwidth,
+            alpha=alpha,
+            in_keys=in_keys,
+            out_keys=out_keys,
+            append_reward=append_reward,
+        )
+        if seed is None:
+            seed = int(torch.randint(2**62, ()).item())
+        self.seed = int(seed)
+        gen = torch.Generator().manual_seed(self.seed)
+        omega = torch.randn(self.obs_dim, num_features, generator=gen, dtype=torch.float64)
+        phase = torch.rand(num_features, generator=gen, dtype=torch.float64) * (2 * math.pi)
+        self.register_buffer("omega", (omega / self.bandwidth).to(dtype))
+        self.register_buffer("phase", phase.to(dtype))
+
+    def feature_map(self, z: torch.Tensor) -> torch.Tensor:
+        """``psi_rf(z)`` of eq. ``alg_phi_rf_defn``: ``[*B, obs_dim] -> [*B, m]``."""
+        if z.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"z must have width obs_dim = {self.obs_dim}, got shape {tuple(z.shape)}."
+            )
+        omega, phase = self.omega, self.phase
+        if z.dtype != omega.dtype:
+            z = z.to(omega.dtype)
+        if self.alpha != 0.0:
+            omega = omega * (1.0 / math.sqrt(1.0 - self.alpha**2))
+        # cos(x) = sin(x + pi/2): torch's CPU sin is several times faster than its cos
+        arg = torch.addmm(phase + 0.5 * math.pi, z.reshape(-1, self.obs_dim), omega)
+        psi = arg.sin() if needs_graph(z) else arg.sin_()
+        psi = psi.reshape(*z.shape[:-1], self.num_features)
+        if self.alpha == 0.0:
+            return psi
+        return psi * feature_scale(z, self.alpha, self.bandwidth).unsqueeze(-1)

@@ -1,0 +1,169 @@
+"""The TorchRL plumbing shared by the spectral feature transforms.
+
+A spectral feature transform maps a (state, action) pair to the spectral dynamics embedding
+``phi(s, a) = [psi(f(s, a)), r(s, a)]`` of the paper (Lemma "Bochner linear representation" and
+Lemma "Mercer linear representation"; Algorithm 2). Subclasses implement only ``feature_map``,
+the truncation ``psi`` on a batch of points ``z = obs(f(s, a))``; this base class wires it into
+TorchRL: a standalone call or a replay-buffer transform (``forward``), a ``TransformedEnv`` step
+(``_step``), specs, keys and input checks.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from sdec_trl.systems import ControlSystem
+from sdec_trl.transforms.kernels import check_alpha, check_bandwidth
+
+__all__ = ["SpectralFeatures"]
+
+
+class SpectralFeatures(Transform):
+    """Base class of the spectral dynamics embeddings ``phi(s, a) = [psi(f(s, a)), r(s, a)]``.
+
+    ``psi`` is computed on the observation of the noise-free next state, ``z = obs(f(s, a))``
+    (angles as cos/sin), with the system's own ``f``, ``r`` and ``obs``. Everything is
+    differentiable: gradients flow through ``f`` and ``r`` to the action.
+
+    Where the output goes:
+
+    - standalone or as a replay-buffer transform (``forward``): ``phi`` of the ``state`` and
+      ``action`` of the input is written next to them, under ``out_keys[0]``;
+    - inside a ``TransformedEnv``: like the reward, ``phi(s_t, a_t)`` of the action taken is
+      written to the ``"next"`` tensordict of step ``t`` (the reset tensordict carries zeros,
+      there being no action yet). The observation spec declares it.
+
+    Args:
+        system (ControlSystem): the system whose dynamics, reward and observation map are used.
+        num_features (int): the number ``m`` of features ``psi``.
+        bandwidth (float): the kernel bandwidth (the ``sigma`` of the lemmas).
+        alpha (float): the factorisation scale, in ``[0, 1)``.
+        in_keys (list of NestedKey, optional): the state and action keys. Defaults to
+            ``["state", "action"]``.
+        out_keys (list of NestedKey, optional): the output key. Defaults to ``["features"]``.
+        append_reward (bool, optional): output ``[psi, r]`` (width ``m + 1``, the paper's
+            ``phi``) when True, ``psi`` alone (width ``m``) when False. Defaults to True.
+    """
+
+    def __init__(
+        self,
+        system: ControlSystem,
+        num_features: int,
+        *,
+        bandwidth: float,
+        alpha: float,
+        in_keys=None,
+        out_keys=None,
+        append_reward: bool = True,
+    ) -> None:
+        if not isinstance(system, ControlSystem):
+            raise ValueError(
+                f"system must be a sdec_trl.ControlSystem, got {type(system).__name__}."
+            )
+        if isinstance(num_features, bool) or not isinstance(num_features, int) or num_features < 1:
+            raise ValueError(f"num_features must be an integer >= 1, got {num_features!r}.")
+        in_keys = ["state", "action"] if in_keys is None else list(in_keys)
+        out_keys = ["features"] if out_keys is None else list(out_keys)
+        if len(in_keys) != 2:
+            raise ValueError(f"in_keys must name the state and the action keys, got {in_keys}.")
+        if len(out_keys) != 1:
+            raise ValueError(f"out_keys must name one output key, got {out_keys}.")
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.system = system
+        self.num_features = num_features
+        self.alpha = check_alpha(alpha)
+        self.bandwidth = check_bandwidth(bandwidth)
+        self.append_reward = bool(append_reward)
+        self.obs_dim = system.obs_dim
+
+    # ------------------------------------------------------------------ maths
+    @property
+    def out_features(self) -> int:
+        """Width of the output: ``m + 1`` with the reward appended, else ``m``."""
+        return self.num_features + int(self.append_reward)
+
+    def feature_map(self, z: torch.Tensor) -> torch.Tensor:
+        """The truncation ``psi(z)`` on points ``z`` of shape ``[*B, obs_dim]`` -> ``[*B, m]``."""
+        raise NotImplementedError
+
+    def _check_inputs(self, state: torch.Tensor, action: torch.Tensor) -> None:
+        sys = self.system
+        if state.shape[-1] != sys.state_dim or action.shape[-1] != sys.action_dim:
+            raise ValueError(
+                f"{type(self).__name__} of system {sys.name!r} expects states of width "
+                f"{sys.state_dim} and actions of width {sys.action_dim}, got shapes "
+                f"{tuple(state.shape)} and {tuple(action.shape)}."
+            )
+
+    def embed(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(psi(obs(f(s, a))), r(s, a))`` with shapes ``[*B, m]`` and ``[*B]``."""
+        self._check_inputs(state, action)
+        z = self.system.observe(self.system.dynamics(state, action))
+        return self.feature_map(z), self.system.reward(state, action)
+
+    def phi(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The transform's output for ``(state, action)``: ``[psi, r]`` or ``psi``."""
+        psi, reward = self.embed(state, action)
+        if not self.append_reward:
+            return psi
+        return torch.cat([psi, reward.unsqueeze(-1).to(psi.dtype)], -1)
+
+    # ------------------------------------------------------------------ TorchRL plumbing
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state_key, action_key = self.in_keys
+        out = self.phi(tensordict.get(state_key), tensordict.get(action_key))
+        tensordict.set(self.out_keys[0], out)
+        return tensordict
+
+    forward = _call
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        state_key, action_key = self.in_keys
+        out = self.phi(tensordict.get(state_key), tensordict.get(action_key))
+        next_tensordict.set(self.out_keys[0], out)
+        return next_tensordict
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        state = tensordict_reset.get(self.in_keys[0])
+        zeros = state.new_zeros((*state.shape[:-1], self.out_features))
+        tensordict_reset.set(self.out_keys[0], zeros.to(self._feature_dtype()))
+        return tensordict_reset
+
+    def _feature_dtype(self) -> torch.dtype:
+        for buf in self.buffers():
+            if buf.is_floating_point():
+                return buf.dtype
+        return torch.get_default_dtype()
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        state_key = self.in_keys[0]
+        if state_key not in observation_spec.keys(True, True):
+            raise ValueError(
+                f"{type(self).__name__}: the env has no {state_key!r} observation to compute "
+                f"features from (observation keys: {list(observation_spec.keys(True, True))})."
+            )
+        state_spec = observation_spec[state_key]
+        if state_spec.shape[-1] != self.system.state_dim:
+            raise ValueError(
+                f"{type(self).__name__} was built for system {self.system.name!r} with state width "
+                f"{self.system.state_dim}, but the env's {state_key!r} has width "
+                f"{state_spec.shape[-1]}."
+            )
+        observation_spec[self.out_keys[0]] = Unbounded(
+            shape=(*state_spec.shape[:-1], self.out_features),
+            dtype=self._feature_dtype(),
+            device=state_spec.device,
+        )
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(system={self.system.name!r}, num_features="
+            f"{self.num_features}, bandwidth={self.bandwidth}, alpha={self.alpha}, "
+            f"in_keys={self.in_keys}, out_keys={self.out_keys})"
+        )

@@ -1,0 +1,386 @@
+"""Spectral dynamics embeddings: the mathematics (kernel, Lemma 1, Nystrom) and the TorchRL plumbing."""
+
+import math
+
+import pytest
+import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from sdec_trl import ControlSystem, make_env, make_system
+from sdec_trl.transforms import NystromFeatures, RandomFourierFeatures
+from sdec_trl.transforms.kernels import (
+    gaussian_kernel,
+    k_alpha,
+    log_p_alpha,
+    top_eigenpairs,
+)
+
+from .conftest import SYSTEM_NAMES, devices
+
+PENDULUM = make_system("pendulum", sigma=1.0)
+
+
+def plane_system(noise=0.5, box=1.0):
+    """A 2-D system with identity observation and isotropic noise: P(s'|s,a) = N(f(s,a), noise^2 I)."""
+
+    def f(s, a):
+        return torch.stack(
+            [s[..., 0] + 0.3 * torch.sin(s[..., 1]), 0.9 * s[..., 1] + 0.2 * a[..., 0]], -1
+        )
+
+    return ControlSystem(
+        name="plane",
+        state_dim=2,
+        action_dim=1,
+        dynamics=f,
+        reward=lambda s, a: -(s**2).sum(-1) - 0.1 * a[..., 0] ** 2,
+        sample_initial_state=lambda b, g: torch.rand(b, 2, generator=g, device=g.device) - 0.5,
+        action_low=[-1.0],
+        action_high=[1.0],
+        noise_std=[noise, noise],
+        horizon=20,
+        dt=0.1,
+        observation_low=[-box, -box],
+        observation_high=[box, box],
+    )
+
+
+# ---------------------------------------------------------------------------- random features
+def _rff_kernel_rms_error(m, bandwidth, pairs, seeds):
+    x, y = pairs
+    errs = []
+    for seed in seeds:
+        rff = RandomFourierFeatures(
+            PENDULUM, m, bandwidth=bandwidth, seed=seed, dtype=torch.float64
+        )
+        approx = (2.0 / m) * (rff.feature_map(x) * rff.feature_map(y)).sum(-1)
+        exact = torch.exp(-((x - y) ** 2).sum(-1) / (2 * bandwidth**2))
+        errs.append(((approx - exact) ** 2).mean())
+    return math.sqrt(float(torch.stack(errs).mean()))
+
+
+def test_random_features_reproduce_gaussian_kernel_with_error_like_m_to_minus_half():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(400, 3, generator=gen, dtype=torch.float64)
+    y = x + 0.8 * torch.randn(400, 3, generator=gen, dtype=torch.float64)
+    e256 = _rff_kernel_rms_error(256, 1.3, (x, y), seeds=range(6))
+    e4096 = _rff_kernel_rms_error(4096, 1.3, (x, y), seeds=range(6))
+    # Monte-Carlo error: each term has variance <= 1, so RMS <= 1/sqrt(m) ... and ~ m^-1/2
+    assert e4096 < 1.0 / math.sqrt(4096)
+    assert 3.0 < e256 / e4096 < 5.3  # sqrt(4096 / 256) = 4
+
+
+def test_alpha_zero_is_plain_cosine_features():
+    rff = RandomFourierFeatures(PENDULUM, 64, bandwidth=0.7, alpha=0.0, seed=3)
+    z = torch.randn(10, 3)
+    torch.testing.assert_close(rff.feature_map(z), torch.cos(z @ rff.omega + rff.phase))
+    # the draws follow omega ~ N(0, bw^-2 I), b ~ U[0, 2 pi]
+    big = RandomFourierFeatures(PENDULUM, 20000, bandwidth=0.7, seed=0, dtype=torch.float64)
+    assert big.omega.std().item() == pytest.approx(1 / 0.7, rel=0.02)
+    assert 0.0 <= big.phase.min() and big.phase.max() <= 2 * math.pi
+    assert big.phase.mean().item() == pytest.approx(math.pi, rel=0.02)
+
+
+def test_alpha_features_scale_as_g_alpha_over_alpha_d():
+    alpha, bw = 0.4, 1.5
+    rff = RandomFourierFeatures(
+        PENDULUM, 32, bandwidth=bw, alpha=alpha, seed=1, dtype=torch.float64
+    )
+    z = torch.randn(5, 3, dtype=torch.float64)
+    g = torch.exp(alpha**2 * (z**2).sum(-1) / (2 * (1 - alpha**2) * bw**2))
+    expected = (
+        g[:, None] / alpha**3 * torch.cos(z @ rff.omega / math.sqrt(1 - alpha**2) + rff.phase)
+    )
+    torch.testing.assert_close(rff.feature_map(z), expected)
+
+
+def _bochner_density_error(m, alpha, seeds, system, sa, s_next):
+    s, a = sa
+    bw = float(system.noise_std[0])
+    mean = system.dynamics(s, a)
+    exact = torch.exp(-((s_next[None] - mean[:, None]) ** 2).sum(-1) / (2 * bw**2)) / (
+        2 * math.pi * bw**2
+    )
+    errs = []
+    for seed in seeds:
+        rff = RandomFourierFeatures(
+            system, m, bandwidth=bw, alpha=alpha, seed=seed, dtype=torch.float64
+        )
+        psi, _ = rff.embed(s, a)  # [P, m]
+        mu = torch.exp(log_p_alpha(s_next, alpha, bw))[:, None] * torch.cos(
+            math.sqrt(1 - alpha**2) * s_next @ rff.omega + rff.phase
+        )  # [Q, m]
+        approx = (2.0 / m) * psi @ mu.T  # the factor 2 of averaging over b
+        errs.append(((approx - exact) ** 2).mean())
+    return math.sqrt(float(torch.stack(errs).mean())), float(exact.max())
+
+
+@pytest.mark.parametrize("alpha", [0.3, 0.6])
+def test_bochner_lemma_reproduces_the_gaussian_transition_density(alpha):
+    system = plane_system(noise=0.5)
+    gen = torch.Generator().manual_seed(0)
+    s = torch.rand(6, 2, generator=gen, dtype=torch.float64) - 0.5
+    a = torch.rand(6, 1, generator=gen, dtype=torch.float64) * 2 - 1
+    s_next = torch.rand(40, 2, generator=gen, dtype=torch.float64) * 2.4 - 1.2
+    e_small, peak = _bochner_density_error(1024, alpha, range(4), system, (s, a), s_next)
+    e_large, _ = _bochner_density_error(16384, alpha, range(4), system, (s, a), s_next)
+    assert e_large < 0.03 * peak  # P(s'|s,a) is recovered to a few percent of its peak
+    assert 2.8 < e_small / e_large < 5.5  # and the error shrinks like m^-1/2 (ratio 4)
+
+
+def test_large_z_with_alpha_raises_instead_of_inf():
+    rff = RandomFourierFeatures(PENDULUM, 16, alpha=0.9, seed=0)
+    z = torch.full((2, 3), 40.0)
+    with pytest.raises(OverflowError, match=r"g_alpha\(z\) / alpha\^d .* overflows torch.float32"):
+        rff.feature_map(z)
+    nys = NystromFeatures(PENDULUM, 8, num_landmarks=32, alpha=0.9, seed=0)
+    with pytest.raises(OverflowError, match="overflows"):
+        nys.feature_map(z)
+    out = rff.feature_map(torch.full((2, 3), 2.0))  # moderate |z|: finite
+    assert torch.isfinite(out).all()
+
+
+def test_gradients_flow_through_f_and_r_to_the_action_and_match_finite_differences():
+    system = make_system("pendulum", sigma=1.0)
+    s = torch.tensor([[0.3, 1.0], [2.5, -2.0], [-1.0, 0.5]], dtype=torch.float64)
+    a0 = torch.tensor([[0.5], [-1.2], [0.1]], dtype=torch.float64, requires_grad=True)
+    for feats in (
+        RandomFourierFeatures(system, 16, seed=0, dtype=torch.float64),
+        RandomFourierFeatures(system, 16, alpha=0.3, seed=0, dtype=torch.float64),
+        NystromFeatures(system, 12, num_landmarks=64, alpha=0.2, seed=0, dtype=torch.float64),
+    ):
+        assert torch.autograd.gradcheck(lambda a, feats=feats: feats.phi(s, a), (a0,))
+        grad = torch.autograd.grad(feats.phi(s, a0).sum(), a0)[0]
+        assert grad.abs().min() > 0  # the action really moves the features
+
+
+# ---------------------------------------------------------------------------- Nystrom
+@pytest.mark.parametrize("alpha", [0.0, 0.4])
+def test_nystrom_with_m_equal_n_is_exact_on_the_landmarks(alpha):
+    system = plane_system()
+    # 120 landmarks in [-1, 1]^2 at bandwidth 0.25: the Gram matrix is well conditioned (> 1e-10)
+    nys = NystromFeatures(
+        system, 120, num_landmarks=120, bandwidth=0.25, alpha=alpha, seed=0, dtype=torch.float64
+    )
+    assert nys.num_floored == 0
+    x = nys.landmarks
+    phi = nys.kernel_features(x)
+    torch.testing.assert_close(phi @ phi.T, k_alpha(x, x, alpha, 0.25), atol=1e-8, rtol=0)
+    if alpha == 0.0:  # the feature map is the inner map itself
+        torch.testing.assert_close(nys.feature_map(x), phi)
+
+
+@pytest.mark.filterwarnings("ignore:NystromFeatures.*were floored:UserWarning")  # n = 256 at bw 0.5
+def test_nystrom_error_off_the_landmarks_falls_as_n_grows():
+    system = plane_system()
+    gen = torch.Generator().manual_seed(1)
+    x = torch.rand(500, 2, generator=gen, dtype=torch.float64) * 2 - 1
+    y = torch.rand(500, 2, generator=gen, dtype=torch.float64) * 2 - 1
+    errs = []
+    for n in (16, 64, 256):
+        e = []
+        for seed in range(3):
+            nys = NystromFeatures(
+                system, n, num_landmarks=n, bandwidth=0.5, seed=seed, dtype=torch.float64
+            )
+            approx = (nys.kernel_features(x) * nys.kernel_features(y)).sum(-1)
+            e.append((approx - gaussian_kernel(x, y, 0.5).diagonal()).abs().mean())
+        errs.append(float(torch.stack(e).mean()))
+    assert errs[0] > 3 * errs[1] > 9 * errs[2]
+    assert errs[2] < 1e-3
+
+
+def test_nystrom_features_are_linearly_independent():
+    nys = NystromFeatures(PENDULUM, 48, num_landmarks=512, seed=0, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(2)
+    s = PENDULUM.sample_initial_state(4000, gen, dtype=torch.float64) * torch.tensor(
+        [1.0, 4.0], dtype=torch.float64
+    )
+    a = torch.rand(4000, 1, generator=gen, dtype=torch.float64) * 4 - 2
+    psi, _ = nys.embed(s, a)
+    sv = torch.linalg.svdvals(psi / math.sqrt(len(psi)))
+    assert torch.linalg.matrix_rank(psi.T @ psi / len(psi)).item() == 48
+    assert sv.min() / sv.max() > 1e-6
+
+
+def test_randomized_eigensolver_matches_exact():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(1500, 3, generator=gen, dtype=torch.float64) * 4 - 2
+    gram = gaussian_kernel(x, x, 1.0)
+    vals, vecs = top_eigenpairs(gram, 100, method="exact")
+    r_vals, r_vecs = top_eigenpairs(gram, 100, method="randomized", generator=gen)
+    torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-7, atol=0)
+    assert (
+        (r_vals - vals).abs() / vals
+    ).max() < 1e-3  # the tail, where lambda_100 / lambda_1 ~ 1e-3
+    # both give Nystrom approximations of the same quality
+    exact_err = (gram - (vecs * vals) @ vecs.T).norm()
+    rand_err = (gram - (r_vecs * r_vals) @ r_vecs.T).norm()
+    assert rand_err < 1.001 * exact_err
+
+
+def test_tiny_eigenvalues_are_floored_with_a_warning():
+    system = plane_system(box=0.05)  # a tiny box: the Gram matrix is nearly rank one
+    with pytest.warns(UserWarning, match=r"of the 40 leading eigenvalues .* were floored"):
+        nys = NystromFeatures(system, 40, num_landmarks=40, bandwidth=1.0, seed=0)
+    assert nys.num_floored > 0
+    s = torch.rand(10, 2) * 0.05
+    assert torch.isfinite(nys.phi(s, torch.zeros(10, 1))).all()
+
+
+def test_p_alpha_landmarks():
+    nys = NystromFeatures(
+        plane_system(),
+        16,
+        num_landmarks=4000,
+        alpha=0.5,
+        bandwidth=0.3,
+        landmark_distribution="p_alpha",
+        seed=0,
+        dtype=torch.float64,
+    )
+    assert nys.landmarks.std().item() == pytest.approx(0.3 / 0.5, rel=0.05)
+
+
+# ---------------------------------------------------------------------------- TorchRL plumbing
+@pytest.mark.parametrize("name", SYSTEM_NAMES)
+@pytest.mark.parametrize("kind", ["rff", "nystrom"])
+def test_transform_inside_transformed_env(name, kind):
+    base = make_env(name, num_envs=3, sigma=1.0, seed=0)
+    if kind == "rff":
+        feats = RandomFourierFeatures(base.system, 32, seed=0)
+    else:
+        feats = NystromFeatures(base.system, 16, num_landmarks=64, seed=0)
+    env = TransformedEnv(base, feats)
+    check_env_specs(env)
+    assert env.observation_spec["features"].shape == (3, 33 if kind == "rff" else 17)
+    roll = env.rollout(8)
+    expected = feats.phi(roll["state"], roll["action"])  # phi(s_t, a_t) of the action taken
+    torch.testing.assert_close(roll["next", "features"], expected)
+    torch.testing.assert_close(roll["next", "features"][..., -1:], roll["next", "reward"])
+
+
+def test_transform_on_a_replay_buffer_sample():
+    env = make_env("cartpole", num_envs=4, sigma=1.0, seed=0)
+    data = env.rollout(25, break_when_any_done=False).reshape(-1)
+    feats = RandomFourierFeatures(env.system, 64, seed=0, append_reward=False, out_keys=["psi"])
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(1000), batch_size=32, transform=feats.clone()
+    )
+    rb.extend(data)
+    sample = rb.sample()
+    assert sample["psi"].shape == (32, 64)
+    torch.testing.assert_close(sample["psi"], feats.embed(sample["state"], sample["action"])[0])
+
+
+def test_custom_keys():
+    feats = RandomFourierFeatures(
+        PENDULUM, 8, seed=0, in_keys=[("agent", "s"), "u"], out_keys=["phi"]
+    )
+    from tensordict import TensorDict
+
+    td = TensorDict({("agent", "s"): torch.zeros(2, 2), "u": torch.ones(2, 1)}, batch_size=[2])
+    assert feats(td)["phi"].shape == (2, 9)
+
+
+def test_draws_are_buffers_state_dict_round_trips_and_seeds_reproduce():
+    a = RandomFourierFeatures(PENDULUM, 32, seed=5)
+    b = RandomFourierFeatures(PENDULUM, 32, seed=5)
+    c = RandomFourierFeatures(PENDULUM, 32, seed=6)
+    z = torch.randn(4, 3)
+    torch.testing.assert_close(a.feature_map(z), b.feature_map(z))
+    assert not torch.allclose(a.feature_map(z), c.feature_map(z))
+    assert set(a.state_dict()) == {"omega", "phase"}
+    assert not list(a.parameters())
+    c.load_state_dict(a.state_dict())
+    torch.testing.assert_close(a.feature_map(z), c.feature_map(z))
+    n1 = NystromFeatures(PENDULUM, 8, num_landmarks=40, seed=1)
+    n2 = NystromFeatures(PENDULUM, 8, num_landmarks=40, seed=2)
+    n2.load_state_dict(n1.state_dict())
+    torch.testing.assert_close(n1.feature_map(z), n2.feature_map(z))
+    assert set(n1.state_dict()) == {"landmarks", "eigenvalues", "projection"}
+
+
+@pytest.mark.parametrize("device", devices())
+def test_moving_to_a_device_moves_the_draws(device):
+    feats = NystromFeatures(PENDULUM, 8, num_landmarks=40, seed=1).to(device)
+    rff = RandomFourierFeatures(PENDULUM, 8, seed=1).to(device)
+    assert feats.projection.device.type == rff.omega.device.type == torch.device(device).type
+    s = torch.zeros(3, 2, device=device)
+    assert feats.phi(s, torch.zeros(3, 1, device=device)).device.type == torch.device(device).type
+
+
+@pytest.mark.parametrize(
+    "build,match",
+    [
+        (
+            lambda: RandomFourierFeatures(PENDULUM, 8, alpha=1.0),
+            r"alpha must lie in \[0, 1\), got 1.0",
+        ),
+        (lambda: RandomFourierFeatures(PENDULUM, 8, alpha=-0.1), r"alpha must lie in \[0, 1\)"),
+        (
+            lambda: NystromFeatures(PENDULUM, 8, num_landmarks=16, alpha=1.5),
+            r"alpha must lie in \[0, 1\)",
+        ),
+        (
+            lambda: RandomFourierFeatures(PENDULUM, 0),
+            r"num_features must be an integer >= 1, got 0",
+        ),
+        (
+            lambda: RandomFourierFeatures(PENDULUM, 8, bandwidth=0.0),
+            r"bandwidth must be a positive finite number",
+        ),
+        (
+            lambda: NystromFeatures(PENDULUM, 8, num_landmarks=16, bandwidth=-1.0),
+            r"bandwidth must be",
+        ),
+        (
+            lambda: NystromFeatures(PENDULUM, 32, num_landmarks=16),
+            r"num_features \(32\) must not exceed num_landmarks \(16\)",
+        ),
+        (
+            lambda: NystromFeatures(PENDULUM, 4, landmarks=torch.zeros(10, 2)),
+            r"landmarks must have shape \(num_landmarks, obs_dim\) = \(n, 3\).*got \(10, 2\)",
+        ),
+        (
+            lambda: NystromFeatures(PENDULUM, 4, landmarks=torch.zeros(10, 3), num_landmarks=12),
+            r"num_landmarks \(12\) disagrees",
+        ),
+        (lambda: NystromFeatures(PENDULUM, 4), r"num_landmarks must be an integer >= 1"),
+        (
+            lambda: NystromFeatures(PENDULUM, 4, num_landmarks=16, landmark_distribution="p_alpha"),
+            r"needs alpha in \(0, 1\)",
+        ),
+        (
+            lambda: NystromFeatures(PENDULUM, 4, num_landmarks=16, landmark_distribution="grid"),
+            r"landmark_distribution must be one of",
+        ),
+        (
+            lambda: NystromFeatures(PENDULUM, 4, num_landmarks=16, box=([0, 0], [1, 1])),
+            r"box must be \(low, high\) with 3 entries",
+        ),
+        (
+            lambda: NystromFeatures(PENDULUM, 4, num_landmarks=16, eigensolver="lanczos"),
+            r"method must be 'auto', 'exact' or 'randomized'",
+        ),
+        (lambda: RandomFourierFeatures("pendulum", 8), r"system must be a sdec_trl\.ControlSystem"),
+    ],
+)
+def test_bad_input_raises_with_the_argument_named(build, match):
+    with pytest.raises(ValueError, match=match):
+        build()
+
+
+def test_features_of_another_system_are_refused():
+    feats = RandomFourierFeatures(PENDULUM, 8, seed=0)
+    with pytest.raises(
+        ValueError,
+        match=r"built for system 'pendulum' with state width 2, but the env's 'state' has width 4",
+    ):
+        _ = TransformedEnv(make_env("cartpole", num_envs=2), feats).observation_spec
+    with pytest.raises(ValueError, match=r"expects states of width 2 and actions of width 1"):
+        feats.phi(torch.zeros(3, 4), torch.zeros(3, 1))
+    with pytest.raises(ValueError, match=r"z must have width obs_dim = 3"):
+        feats.feature_map(torch.zeros(3, 5))
