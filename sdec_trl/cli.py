@@ -2,17 +2,25 @@
 
 Sub-commands:
 
-- ``sdec-trl systems``: the built-in systems and their settings;
-- ``sdec-trl rollout --system NAME``: a batched rollout of a random (or zero) policy, printing
-  the mean and standard deviation of the episode return and the simulation speed.
+- ``sdec-trl train --system pendulum --sigma 1.0 --features rff|nystrom|mlp --num-features 512
+  --steps 30000 --seed 0 --out runs/...``: train SDEC-SAC (or its MLP baseline) with a progress
+  bar, CSV logs, periodic evaluation and checkpoints (``--resume`` continues a run exactly,
+  ``--overwrite`` replaces one);
+- ``sdec-trl eval RUN_DIR``: the evaluation protocol (50 fixed-seed episodes, deterministic
+  policy) on a saved policy; prints mean and std of the return, appends them to
+  ``RUN_DIR/evaluations.csv``;
+- ``sdec-trl plot RUN_DIR [RUN_DIR ...]``: learning curves (mean and spread over seeds) to a PNG;
+- ``sdec-trl systems`` and ``sdec-trl rollout``: the built-in systems; a random-policy rollout.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
@@ -20,7 +28,160 @@ from sdec_trl.systems import SYSTEMS, make_system
 
 __all__ = ["build_parser", "main"]
 
+# flags with a name of their own (the rest are --field-name of the config dataclass)
+_ALIASES = {"total_steps": "--steps", "warmup_steps": "--warmup", "updates_per_step": "--utd"}
+_OPTIONAL_INT = {"num_landmarks", "threads"}
+_CLI_ONLY_DEFAULTS = {"total_steps": 15_000}
 
+
+def _algorithms() -> dict:
+    from sdec_trl.training import SACConfig, SACTrainer
+
+    return {"sac": (SACConfig, SACTrainer)}
+
+
+def _add_config_arguments(parser: argparse.ArgumentParser, config_classes) -> None:
+    """One flag per config field (the union over algorithms), defaults left to the dataclass."""
+    seen = set()
+    for cls in config_classes:
+        for f in dataclasses.fields(cls):
+            if f.name in seen:
+                continue
+            seen.add(f.name)
+            flag = _ALIASES.get(f.name, "--" + f.name.replace("_", "-"))
+            default = f.default if f.default is not dataclasses.MISSING else None
+            kwargs = {"dest": f.name, "default": argparse.SUPPRESS}
+            if isinstance(default, bool):
+                kwargs["action"] = argparse.BooleanOptionalAction
+            elif isinstance(default, tuple):
+                kwargs.update(nargs="+", type=int)
+            elif f.name in _OPTIONAL_INT:
+                kwargs["type"] = int
+            else:
+                kwargs["type"] = type(default)
+            shown = _CLI_ONLY_DEFAULTS.get(f.name, default)
+            kwargs["help"] = f"default: {shown}"
+            if f.name == "system":
+                kwargs["choices"] = sorted(SYSTEMS)
+            parser.add_argument(flag, **kwargs)
+
+
+# ---------------------------------------------------------------------------- train
+def _cmd_train(args: argparse.Namespace) -> int:
+    algorithms = _algorithms()
+    config_cls, trainer_cls = algorithms[args.algo]
+    names = {f.name for f in dataclasses.fields(config_cls)}
+    given = {k: v for k, v in vars(args).items() if k in names}
+    for name, value in _CLI_ONLY_DEFAULTS.items():
+        given.setdefault(name, value)
+    other = sorted(
+        k for k in vars(args) if k not in names and k in _all_config_fields() and k != "algo"
+    )
+    if other:
+        raise ValueError(f"options {other} do not apply to --algo {args.algo}.")
+    config = config_cls(**given)
+    out = args.out or _default_run_dir(config)
+    trainer = trainer_cls(
+        config, out, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
+    )
+    summary = trainer.train()
+    print(
+        f"trained {config.algo} on {config.system} (sigma={config.sigma}) for {summary['frames']} "
+        f"frames in {summary['elapsed_s']:.1f} s; final evaluation return "
+        f"{summary['final_return_mean']:.2f} +- {summary['final_return_std']:.2f}; run folder {out}"
+    )
+    return 0
+
+
+def _all_config_fields() -> set[str]:
+    return {f.name for cls, _ in _algorithms().values() for f in dataclasses.fields(cls)}
+
+
+def _default_run_dir(config) -> str:
+    kind = getattr(config, "features", "")
+    return f"runs/{config.algo}_{kind}_{config.system}_sigma{config.sigma:g}_seed{config.seed}"
+
+
+# ---------------------------------------------------------------------------- eval
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from sdec_trl.training import append_evaluation_row, evaluate_policy
+
+    if (args.run_dir is None) == (args.controller is None):
+        raise ValueError("give either RUN_DIR (a trained policy) or --controller NAME.")
+    if args.run_dir is not None:
+        policy, config, frames = _load_policy(args.run_dir, args.checkpoint)
+        sigma = config.sigma if args.sigma is None else args.sigma
+        system = make_system(config.system, sigma)
+        source = f"{config.algo}:{getattr(config, 'features', '')}"
+        csv_path = Path(args.out) if args.out else Path(args.run_dir) / "evaluations.csv"
+    else:
+        from sdec_trl.baselines import make_controller
+
+        if args.system is None:
+            raise ValueError("--controller needs --system.")
+        sigma = 0.0 if args.sigma is None else args.sigma
+        system = make_system(args.system, sigma)
+        policy = make_controller(args.controller, system)
+        source, frames = f"controller:{args.controller}", ""
+        csv_path = Path(args.out) if args.out else Path("runs") / "evaluations.csv"
+    seed = {} if args.seed is None else {"seed": args.seed}
+    result = evaluate_policy(policy, system, num_episodes=args.episodes, **seed)
+    print(
+        f"{source} on {system.name} (sigma={sigma:g}): return {result.mean:.3f} +- "
+        f"{result.std:.3f} over {result.num_episodes} episodes "
+        f"({result.seconds_per_episode * 1e3:.1f} ms per episode)"
+    )
+    append_evaluation_row(
+        csv_path,
+        {
+            "source": source,
+            "system": system.name,
+            "sigma": sigma,
+            "episodes": result.num_episodes,
+            "mean": result.mean,
+            "std": result.std,
+            "seconds_per_episode": result.seconds_per_episode,
+            "frames": frames,
+        },
+    )
+    return 0
+
+
+def _load_policy(run_dir, checkpoint=None):
+    from sdec_trl.training import RunDirectory, load_config
+    from sdec_trl.training.sac import make_sac_components
+
+    run = RunDirectory(run_dir)
+    if not run.config_path.exists():
+        raise ValueError(f"{run_dir} is not a run folder (no config.json).")
+    config = load_config(run.config_path)
+    state = run.load_checkpoint(checkpoint)
+    if state["config"].to_dict() != config.to_dict() and state["config"].differences(config):
+        raise ValueError(
+            f"the checkpoint does not belong to the run in {run_dir}: "
+            f"{state['config'].differences(config)}"
+        )
+    system = make_system(config.system, config.sigma)
+    if config.algo == "sac":
+        parts = make_sac_components(config, system)
+        parts["loss"].load_state_dict(state["algo"]["loss"])
+        policy = parts["actor"]
+    else:  # pragma: no cover - other algorithms register their own loader
+        raise ValueError(f"cannot evaluate runs of algorithm {config.algo!r}.")
+    return policy, config, state["frames"]
+
+
+# ---------------------------------------------------------------------------- plot
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from sdec_trl.training.plotting import plot_runs
+
+    out = args.out or str(Path(args.run_dirs[0]).parent / "learning_curves.png")
+    path = plot_runs(args.run_dirs, out, metric=args.metric)
+    print(f"wrote {path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- misc
 def _cmd_systems(args: argparse.Namespace) -> int:
     print(
         f"{'name':12s} {'state':>5s} {'action':>6s} {'obs':>4s} {'horizon':>7s} {'dt':>6s}  description"
@@ -75,6 +236,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
+    p = sub.add_parser(
+        "train",
+        help="train SDEC-SAC (or the MLP-critic SAC baseline)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--algo", default="sac", choices=sorted(_algorithms()))
+    p.add_argument("--out", default=None, help="run folder (default: runs/<algo>_<features>_...)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_config_arguments(p, [cls for cls, _ in _algorithms().values()])
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a saved policy or a model-based controller")
+    p.add_argument("run_dir", nargs="?", default=None, help="a run folder of `sdec-trl train`")
+    p.add_argument("--checkpoint", default=None, help="a checkpoint file (default: the run's)")
+    p.add_argument("--controller", default=None, help="a baseline controller instead of a run")
+    p.add_argument("--system", default=None, choices=sorted(SYSTEMS))
+    p.add_argument("--sigma", type=float, default=None, help="noise level (default: the run's)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: fixed)")
+    p.add_argument("--out", default=None, help="CSV file to append the result to")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("plot", help="learning curves of runs to a PNG")
+    p.add_argument("run_dirs", nargs="+")
+    p.add_argument("--out", default=None, help="PNG path (default: next to the first run)")
+    p.add_argument("--metric", default="eval/return_mean")
+    p.set_defaults(func=_cmd_plot)
+
     p = sub.add_parser("systems", help="list the built-in systems")
     p.add_argument("--sigma", type=float, default=0.0)
     p.set_defaults(func=_cmd_systems)
@@ -93,11 +284,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sdec-trl`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from sdec_trl.training.trainer import TrainingDivergedError
+
     try:
         return args.func(args)
     except ValueError as err:
         print(f"sdec-trl {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except TrainingDivergedError as err:
+        print(f"sdec-trl {args.command}: training diverged: {err}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

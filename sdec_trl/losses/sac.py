@@ -1,0 +1,221 @@
+r"""SDEC-SAC: soft actor-critic whose critic is linear in the spectral dynamics embedding.
+
+This is the practical SDEC of the paper's "Simulations" section: SAC (Haarnoja et al. 2018)
+with ``Q(s, a) = r(s, a) + gamma * (w^T psi(f(s, a)) + b)``. The objective is SAC v2, exactly as
+TorchRL's :class:`~torchrl.objectives.SACLoss` states it, with a batch ``(s, a, r, s', d)``,
+``a~ ~ pi(. | s)`` and ``a' ~ pi(. | s')`` reparameterised:
+
+.. math::
+
+    y &= r + \gamma (1 - d) \big(\min_j \bar Q_j(s', a') - \alpha \log \pi(a' | s')\big),\\
+    L_Q &= \textstyle\sum_j \mathrm{mean}\, \ell(Q_j(s, a), y),\qquad
+    L_\pi = \mathrm{mean}\big(\alpha \log \pi(a~ | s) - \min_j Q_j(s, a~)\big),\\
+    L_\alpha &= \mathrm{mean}\big(-\log\alpha\, (\log \pi(a~ | s) + \bar H)\big),
+
+with ``bar Q`` the target critic (Polyak-averaged, :class:`~torchrl.objectives.SoftUpdate`),
+``d`` the ``terminated`` flag (time-limit truncations bootstrap) and ``bar H`` the target
+entropy (``-action_dim`` by default).
+
+What is reused and what differs. SACLoss provides the parameters (functional actor, the
+``num_qvalue_nets`` critic copies and their targets), the temperature ``log_alpha`` and its
+bounds, the target entropy, the keys (:meth:`set_keys`), the discount of the value estimator
+(``make_value_estimator(gamma=...)``) and the output format. Its ``forward`` costs about 6 ms
+per update here (batch 256): tensordict copies, ``to_module`` swaps, distribution objects and a
+``vmap`` over the critic copies that recomputes the features per head. This class's
+:meth:`forward` computes the same three losses from the same parameters in a fraction of that:
+the target actor pass without a graph, the features of each batch once for all heads (the
+heads share them), plain tensors throughout. ``SACLoss.forward(loss, td)`` still works on this
+object and gives the same numbers for the same random draws (the tests check it).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.objectives import SACLoss
+from torchrl.objectives.utils import distance_loss
+
+from sdec_trl.modules.actor import tanh_normal_parts, tanh_normal_rsample
+
+__all__ = ["SpectralSACLoss"]
+
+
+class SpectralSACLoss(SACLoss):
+    """SAC v2 with a critic ensemble evaluated from one embedding per batch.
+
+    Args:
+        actor_network (ProbabilisticActor): a tanh-Gaussian actor over ``(loc, scale)``
+            (:func:`~sdec_trl.modules.make_actor`).
+        qvalue_network (TensorDictModule): a :class:`~sdec_trl.modules.SpectralCritic` (or, for
+            the baseline, a :class:`~sdec_trl.modules.MLPCritic`) wrapped with
+            ``in_keys=[input_key, action_key]`` (``"state"`` for the spectral critic,
+            ``"observation"`` for the MLP) and ``out_keys=["state_action_value"]``.
+
+    Keyword Args:
+        num_qvalue_nets (int, optional): heads of the clipped double-Q ensemble. Defaults to 2.
+        loss_function (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"`` for the critic.
+            Defaults to ``"l2"``.
+        alpha_init (float, optional): initial temperature (the authors used 0.1).
+        **kwargs: every other keyword of :class:`~torchrl.objectives.SACLoss`
+            (``target_entropy``, ``fixed_alpha``, ``min_alpha``, ``max_alpha``, ...).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from sdec_trl import make_env
+        >>> from sdec_trl.losses import SpectralSACLoss
+        >>> from sdec_trl.modules import SpectralCritic, make_actor
+        >>> from sdec_trl.transforms import RandomFourierFeatures
+        >>> env = make_env("pendulum", num_envs=8, sigma=1.0, seed=0)
+        >>> critic = TensorDictModule(
+        ...     SpectralCritic(RandomFourierFeatures(env.system, 64, seed=0)),
+        ...     in_keys=["state", "action"], out_keys=["state_action_value"])
+        >>> loss = SpectralSACLoss(make_actor(env.system), critic, alpha_init=0.1)
+        >>> loss.make_value_estimator(gamma=0.99)
+        >>> target_updater = SoftUpdate(loss, tau=0.005)  # call .step() after each update
+        >>> out = loss(env.rollout(4).reshape(-1))
+        >>> sorted(k for k in out.keys() if k.startswith("loss"))
+        ['loss_actor', 'loss_alpha', 'loss_qvalue']
+    """
+
+    def __init__(
+        self,
+        actor_network,
+        qvalue_network: TensorDictModule,
+        *,
+        num_qvalue_nets: int = 2,
+        loss_function: str = "l2",
+        alpha_init: float = 0.1,
+        **kwargs,
+    ) -> None:
+        critic = getattr(qvalue_network, "module", None)
+        if not all(hasattr(critic, f) for f in ("embed", "head_values", "ensemble_forward")):
+            raise ValueError(
+                "qvalue_network must be a TensorDictModule wrapping a SpectralCritic or an "
+                f"MLPCritic, got {type(critic if critic is not None else qvalue_network).__name__}; "
+                "for another critic use torchrl.objectives.SACLoss."
+            )
+        if len(qvalue_network.in_keys) != 2 or len(qvalue_network.out_keys) != 1:
+            raise ValueError(
+                "qvalue_network must read [input_key, action_key] and write one value key, got "
+                f"in_keys={qvalue_network.in_keys}, out_keys={qvalue_network.out_keys}."
+            )
+        if (
+            isinstance(num_qvalue_nets, bool)
+            or not isinstance(num_qvalue_nets, int)
+            or num_qvalue_nets < 1
+        ):
+            raise ValueError(f"num_qvalue_nets must be an integer >= 1, got {num_qvalue_nets!r}.")
+        if loss_function not in ("l2", "l1", "smooth_l1"):
+            raise ValueError(
+                f"loss_function must be 'l2', 'l1' or 'smooth_l1', got {loss_function!r}."
+            )
+        net, low, high = tanh_normal_parts(actor_network)
+        super().__init__(
+            actor_network,
+            qvalue_network,
+            num_qvalue_nets=num_qvalue_nets,
+            loss_function=loss_function,
+            alpha_init=alpha_init,
+            **kwargs,
+        )
+        # The actor's own network, called directly: SACLoss keeps the actor's parameters
+        # as they are (no copies) unless delay_actor, which SAC v2 does not use.
+        if self.delay_actor:
+            raise ValueError("delay_actor=True is not supported (SAC v2 has no target actor).")
+        self.__dict__["_actor_net"] = net
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+
+    # ------------------------------------------------------------------ critic ensemble
+    def _make_vmap(self) -> None:
+        super()._make_vmap()
+        # SACLoss.forward calls ``self._vmap_qnetworkN0(td, stacked_params)``: evaluate the
+        # heads together (one embedding), so SACLoss.forward stays usable on this object.
+        self._vmap_qnetworkN0 = self._qvalue_ensemble
+
+    def _qvalue_ensemble(
+        self, tensordict: TensorDictBase, params: TensorDictBase
+    ) -> TensorDictBase:
+        in_key, action_key = self.qvalue_network.in_keys
+        value = self.qvalue_network.module.ensemble_forward(
+            tensordict.get(in_key), tensordict.get(action_key), params.get("module")
+        )
+        return TensorDict(
+            {self.qvalue_network.out_keys[0]: value},
+            batch_size=[value.shape[0], *tensordict.batch_size],
+            device=tensordict.device,
+        )
+
+    # ------------------------------------------------------------------ the losses
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        if tensordict.ndim != 1:
+            tensordict = tensordict.reshape(-1)
+        critic = self.qvalue_network.module
+        in_key, action_key = self.qvalue_network.in_keys
+        obs_key = self.actor_network.in_keys[0]
+        batch = tensordict.batch_size[0]
+
+        obs = tensordict.get(obs_key)
+        next_obs = tensordict.get(("next", obs_key))
+        x, next_x = tensordict.get(in_key), tensordict.get(("next", in_key))
+        action = tensordict.get(action_key)
+        reward = tensordict.get(("next", keys.reward)).reshape(batch)
+        terminated = tensordict.get(("next", keys.terminated)).reshape(batch)
+
+        low, high = self.action_low, self.action_high
+        alpha = self._alpha
+        # soft Bellman target: a' ~ pi(. | s') and the target critic, without a graph (the
+        # noise is drawn in SACLoss's order: s' first, then s)
+        with torch.no_grad():
+            loc, scale = self._actor_net(next_obs)
+            noise_next = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device)
+            next_action, next_log_prob = tanh_normal_rsample(loc, scale, low, high, noise_next)
+            # one embedding for the logged (s, a) and for (s', a'): the features are fixed
+            emb, emb_reward = critic.embed(
+                torch.cat([x, next_x], 0), torch.cat([action, next_action.to(action.dtype)], 0)
+            )
+            next_q = critic.head_values(
+                emb[batch:],
+                _rows(emb_reward, batch, None),
+                self.target_qvalue_network_params.get("module"),
+            ).min(0)[0]
+            next_value = next_q - alpha * next_log_prob
+            gamma = self.value_estimator.gamma
+            target = reward + gamma * (~terminated).to(reward.dtype) * next_value
+
+        # critic loss on the logged actions (sum over heads, mean over the batch)
+        q = critic.head_values(
+            emb[:batch], _rows(emb_reward, 0, batch), self.qvalue_network_params.get("module")
+        )
+        loss_qvalue = distance_loss(q, target.expand_as(q), loss_function=self.loss_function)
+        loss_qvalue = loss_qvalue.sum(0).mean()
+
+        # actor loss: a~ ~ pi(. | s) reparameterised, through f and r to the action, with the
+        # critic parameters detached
+        loc, scale = self._actor_net(obs)
+        noise = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device)
+        new_action, log_prob_pi = tanh_normal_rsample(loc, scale, low, high, noise)
+        pi_emb, pi_reward = critic.embed(x, new_action)
+        q_pi = critic.head_values(
+            pi_emb, pi_reward, self._cached_detached_qvalue_params.get("module")
+        ).min(0)[0]
+        loss_actor = (alpha * log_prob_pi - q_pi).mean()
+        loss_alpha = self._alpha_loss(log_prob_pi.detach()).mean()
+        return TensorDict(
+            {
+                "loss_actor": loss_actor,
+                "loss_qvalue": loss_qvalue,
+                "loss_alpha": loss_alpha,
+                "alpha": alpha,
+                "entropy": -log_prob_pi.detach().mean(),
+            },
+            batch_size=[],
+        )
+
+
+def _rows(tensor, start, stop):
+    return None if tensor is None else tensor[start:stop]

@@ -1,0 +1,150 @@
+"""The tanh-Gaussian actor of SAC (the authors' settings: MLP 2x256 ELU, log-std in [-5, 2])."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+from sdec_trl.systems import ControlSystem
+
+__all__ = ["BoundedLogStd", "make_actor", "tanh_normal_parts", "tanh_normal_rsample"]
+
+_ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
+
+
+class BoundedLogStd(nn.Module):
+    """Splits ``[loc, x]`` and maps ``x`` to a scale with ``log_std`` squashed into ``[low, high]``.
+
+    ``log_std = low + (high - low) * (tanh(x) + 1) / 2`` (the SAC convention of the authors' code).
+
+    Args:
+        log_std_min (float): lower bound of the log standard deviation.
+        log_std_max (float): upper bound of the log standard deviation.
+    """
+
+    def __init__(self, log_std_min: float = -5.0, log_std_max: float = 2.0) -> None:
+        super().__init__()
+        if not log_std_min < log_std_max:
+            raise ValueError(
+                f"log_std bounds must satisfy min < max, got ({log_std_min}, {log_std_max})."
+            )
+        self.log_std_min = float(log_std_min)
+        self.log_std_max = float(log_std_max)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, raw = x.chunk(2, -1)
+        half = 0.5 * (self.log_std_max - self.log_std_min)
+        log_std = self.log_std_min + half * (torch.tanh(raw) + 1.0)
+        return loc, log_std.exp()
+
+
+def make_actor(
+    system: ControlSystem,
+    *,
+    hidden: Sequence[int] = (256, 256),
+    activation: str = "elu",
+    log_std_bounds: tuple[float, float] = (-5.0, 2.0),
+    observation_key="observation",
+    action_key="action",
+    device: torch.device | str | None = None,
+) -> ProbabilisticActor:
+    """The SAC actor: ``obs -> MLP -> (loc, scale) -> TanhNormal`` over the system's action box.
+
+    Its deterministic mode (``ExplorationType.DETERMINISTIC``, used by the evaluation protocol)
+    is the squashed mean ``tanh(loc)`` mapped to the box.
+
+    Args:
+        system (ControlSystem): gives the observation width and the action box.
+        hidden (sequence of int, optional): hidden widths. Defaults to ``(256, 256)``.
+        activation (str, optional): ``"elu"``, ``"relu"``, ``"tanh"`` or ``"silu"``.
+        log_std_bounds (tuple, optional): bounds of the log standard deviation.
+        observation_key, action_key (NestedKey, optional): input and output keys.
+        device (optional): where the parameters live.
+
+    Examples:
+        >>> import torch
+        >>> from sdec_trl import make_env
+        >>> from sdec_trl.modules import make_actor
+        >>> env = make_env("pendulum", num_envs=4, seed=0)
+        >>> actor = make_actor(env.system)
+        >>> td = actor(env.reset())
+        >>> td["action"].shape, bool(td["action"].abs().max() <= 2.0)
+        (torch.Size([4, 1]), True)
+    """
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}.")
+    if not hidden or any(int(h) < 1 for h in hidden):
+        raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden!r}.")
+    net = nn.Sequential(
+        MLP(
+            in_features=system.obs_dim,
+            out_features=2 * system.action_dim,
+            num_cells=list(hidden),
+            activation_class=_ACTIVATIONS[activation],
+            device=device,
+        ),
+        BoundedLogStd(*log_std_bounds),
+    )
+    module = TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale"])
+    low = system.action_low.to(device=device, dtype=torch.float32)
+    high = system.action_high.to(device=device, dtype=torch.float32)
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        out_keys=[action_key],
+        spec=Bounded(low=low, high=high, shape=(system.action_dim,), device=device),
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": low, "high": high},
+        return_log_prob=False,
+    )
+
+
+def tanh_normal_rsample(
+    loc: torch.Tensor,
+    scale: torch.Tensor,
+    low: torch.Tensor,
+    high: torch.Tensor,
+    noise: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reparameterised sample of a tanh-Gaussian on the box ``[low, high]`` and its log-density.
+
+    ``u = loc + scale * noise``, ``a = mid + half * tanh(u)`` with ``mid, half`` the centre and
+    half-width of the box, and ``log pi(a) = sum_i [log N(u_i; loc_i, scale_i) - log(1 -
+    tanh(u_i)^2) - log half_i]``, with ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2 u))``
+    computed stably. It equals TorchRL's ``TanhNormal(loc, scale, low, high)`` (its ``rsample``
+    draws ``noise`` from the same stream as ``torch.randn``).
+    """
+    u = torch.addcmul(loc, scale, noise)
+    half = 0.5 * (high - low)
+    action = torch.addcmul(0.5 * (high + low), half, torch.tanh(u))
+    log_normal = -0.5 * noise.square() - scale.log() - 0.5 * math.log(2.0 * math.pi)
+    log_jacobian = 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u)) + half.log()
+    return action, (log_normal - log_jacobian).sum(-1)
+
+
+def tanh_normal_parts(actor: ProbabilisticActor) -> tuple[nn.Module, torch.Tensor, torch.Tensor]:
+    """``(net, low, high)`` of a TanhNormal ProbabilisticActor: ``net(obs) -> (loc, scale)``.
+
+    Raises:
+        ValueError: if the actor is not a ``(loc, scale) -> TanhNormal`` ProbabilisticActor.
+    """
+    try:
+        head, prob = actor.module[0], actor.module[-1]
+        dist_class, kwargs = prob.distribution_class, prob.distribution_kwargs
+        net = head.module
+    except (AttributeError, IndexError, TypeError) as err:
+        raise ValueError("actor must be a ProbabilisticActor over a (loc, scale) module.") from err
+    if dist_class is not TanhNormal or list(head.out_keys) != ["loc", "scale"]:
+        raise ValueError(
+            "actor must output (loc, scale) for a TanhNormal distribution (see make_actor), got "
+            f"{getattr(dist_class, '__name__', dist_class)} over {list(head.out_keys)}."
+        )
+    low = torch.as_tensor(kwargs.get("low", -1.0), dtype=torch.float32)
+    high = torch.as_tensor(kwargs.get("high", 1.0), dtype=torch.float32)
+    return net, low, high

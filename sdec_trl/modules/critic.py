@@ -1,0 +1,143 @@
+"""The spectral critic: a Q-function linear in the spectral dynamics embedding.
+
+For a policy pi, the paper's eq. ``q_linear`` gives ``Q^pi(s, a) = r(s, a) + gamma E[V^pi(s')]``
+and the spectral factorisation makes the second term linear in features of ``f(s, a)``. The
+practical SDEC of the paper's "Simulations" section parameterises
+
+    Q(s, a) = r(s, a) + gamma * (w^T psi_bar(s, a) + b),
+
+with ``psi_bar`` the random Fourier or Nystrom features of ``obs(f(s, a))`` (optionally
+normalised as in the authors' code), ``w`` and ``b`` the trained linear head.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from sdec_trl.transforms import SpectralFeatures
+
+__all__ = ["SpectralCritic"]
+
+
+class SpectralCritic(nn.Module):
+    """``Q(s, a) = c r(s, a) + gamma * (w^T psi_bar(s, a) + b)`` on a spectral feature transform.
+
+    The features are fixed (buffers of the transform); only the head ``(w, b)`` and, with
+    ``normalize=True``, the normalisation gain are trained. Gradients flow through ``f`` and
+    ``r`` to the action, which the SAC actor update needs.
+
+    Normalisation (optional, the authors' choice): ``psi_bar = scale * g * LayerNorm(psi)``
+    with a learnable gain ``g`` (initialised to one), zero bias, and a fixed ``scale`` (they
+    used 10 for random features, 50 for Nystrom). Without it, ``psi_bar = scale * psi``.
+
+    :meth:`ensemble_forward` evaluates several heads (the clipped double-Q ensemble of
+    :class:`~sdec_trl.losses.SpectralSACLoss`) from one feature evaluation: the heads share
+    the features, so ``N`` heads cost one feature map plus an ``[m, N]`` product.
+
+    Args:
+        features (SpectralFeatures): a :class:`~sdec_trl.transforms.RandomFourierFeatures` or
+            :class:`~sdec_trl.transforms.NystromFeatures` (its ``append_reward`` is ignored: the
+            reward enters ``Q`` with coefficient one, as in the paper).
+        normalize (bool, optional): apply the LayerNorm normalisation. Defaults to False.
+        scale (float, optional): fixed multiplier of the features. Defaults to 1.0.
+        discount (float, optional): the ``gamma`` in front of the head; defaults to the
+            system's discount.
+        reward_scale (float, optional): the ``c`` of ``Q = c r + gamma (...)``: must equal the
+            training-time reward scaling of the environment (1 when rewards are not scaled).
+
+    Examples:
+        >>> import torch
+        >>> from sdec_trl import make_system
+        >>> from sdec_trl.modules import SpectralCritic
+        >>> from sdec_trl.transforms import RandomFourierFeatures
+        >>> system = make_system("pendulum")
+        >>> critic = SpectralCritic(RandomFourierFeatures(system, 128, seed=0))
+        >>> s, a = torch.zeros(5, 2), torch.zeros(5, 1, requires_grad=True)
+        >>> q = critic(s, a)
+        >>> q.shape
+        torch.Size([5, 1])
+        >>> q.sum().backward(); a.grad.shape  # gradients reach the action through f and r
+        torch.Size([5, 1])
+    """
+
+    def __init__(
+        self,
+        features: SpectralFeatures,
+        *,
+        normalize: bool = False,
+        scale: float = 1.0,
+        discount: float | None = None,
+        reward_scale: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if not isinstance(features, SpectralFeatures):
+            raise ValueError(
+                f"features must be a SpectralFeatures transform, got {type(features).__name__}."
+            )
+        if not (isinstance(scale, (int, float)) and scale > 0):
+            raise ValueError(f"scale must be a positive number, got {scale!r}.")
+        if not (isinstance(reward_scale, (int, float)) and reward_scale > 0):
+            raise ValueError(f"reward_scale must be a positive number, got {reward_scale!r}.")
+        self.features = features
+        self.normalize = bool(normalize)
+        self.scale = float(scale)
+        self.reward_scale = float(reward_scale)
+        self.discount = float(features.system.gamma if discount is None else discount)
+        if not 0.0 < self.discount <= 1.0:
+            raise ValueError(f"discount must lie in (0, 1], got {self.discount!r}.")
+        m = features.num_features
+        dtype = features._feature_dtype()
+        self.head = nn.Linear(m, 1, dtype=dtype)
+        if self.normalize:
+            self.gain = nn.Parameter(torch.ones(m, dtype=dtype))
+
+    @property
+    def num_features(self) -> int:
+        return self.features.num_features
+
+    def embed(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(psi_bar / g, c r)``: the features before the learnable gain, the scaled reward.
+
+        This part has no trainable parameter; :meth:`head_values` applies the heads.
+        """
+        psi, reward = self.features.embed(state, action)
+        if self.normalize:
+            psi = nn.functional.layer_norm(psi, (psi.shape[-1],))
+        if self.scale != 1.0:
+            psi = psi * self.scale
+        reward = reward.to(psi.dtype)
+        if self.reward_scale != 1.0:
+            reward = reward * self.reward_scale
+        return psi, reward
+
+    def head_values(
+        self, psi: torch.Tensor, reward: torch.Tensor, params: TensorDictBase
+    ) -> torch.Tensor:
+        """``Q`` of the ``N`` heads stacked in ``params`` on embedded inputs: ``[N, *B]``.
+
+        ``params`` has this module's parameter structure with a leading ensemble dimension
+        ``N`` (as made by ``LossModule.convert_to_functional(..., expand_dim=N)``).
+        """
+        weight = params.get(("head", "weight"))[:, 0]  # [N, m]
+        bias = params.get(("head", "bias"))  # [N, 1]
+        if self.normalize:
+            weight = weight * params.get("gain")
+        flat = psi.reshape(-1, psi.shape[-1])
+        q = torch.addmm(bias.transpose(0, 1), flat, weight.transpose(0, 1))  # [B, N]
+        q = torch.addcmul(reward.reshape(-1, 1), q, q.new_tensor(self.discount))
+        return q.transpose(0, 1).reshape(weight.shape[0], *psi.shape[:-1])
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        psi, reward = self.embed(state, action)
+        if self.normalize:
+            psi = psi * self.gain
+        return reward.unsqueeze(-1) + self.discount * self.head(psi)
+
+    def ensemble_forward(
+        self, state: torch.Tensor, action: torch.Tensor, params: TensorDictBase
+    ) -> torch.Tensor:
+        """``Q`` of ``N`` heads stacked in ``params``, one feature evaluation: ``[N, *B, 1]``."""
+        psi, reward = self.embed(state, action)
+        return self.head_values(psi, reward, params).unsqueeze(-1)

@@ -1,0 +1,253 @@
+"""Plain dataclass configurations: the CLI fills them, the run folder stores them as JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+from sdec_trl.systems import SYSTEMS
+
+__all__ = ["FEATURES", "SACConfig", "TrainConfig", "config_from_dict", "load_config"]
+
+#: Critic / feature kinds: the two spectral truncations and the MLP baseline.
+FEATURES = ("rff", "nystrom", "mlp")
+
+
+def _positive_int(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
+
+
+def _positive_float(name: str, value) -> None:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not (math.isfinite(value) and value > 0)
+    ):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}.")
+
+
+@dataclass
+class TrainConfig:
+    """What every training algorithm of the library shares.
+
+    Attributes:
+        system: a built-in system name (``pendulum``, ``pendubot``, ``cartpole``,
+            ``quadrotor2d``).
+        sigma: the noise level (``std = sigma * dt`` on the system's noisy coordinates).
+        seed: the seed of everything random in the run (torch, environments, features).
+        total_steps: environment steps (frames) to train for, over all parallel envs.
+        num_envs: parallel environments of the batched training env.
+        eval_every: frames between two evaluations (the protocol of ../shared/SYSTEMS.md).
+        eval_episodes: episodes per evaluation (50 in the protocol).
+        checkpoint_every: frames between two checkpoints (0: at every evaluation only).
+        reward_scale: training-time reward multiplier (evaluation never scales).
+        terminate: use the system's optional training-time failure termination.
+        threads: torch intra-op threads (None: torch's default).
+        device: torch device of the run.
+    """
+
+    algo: ClassVar[str] = "base"
+    #: Fields that may change when a run is resumed (the rest must match the checkpoint).
+    resumable_changes: ClassVar[frozenset] = frozenset(
+        {"total_steps", "eval_every", "checkpoint_every", "threads"}
+    )
+
+    system: str = "pendulum"
+    sigma: float = 0.0
+    seed: int = 0
+    total_steps: int = 30_000
+    num_envs: int = 8
+    eval_every: int = 2_500
+    eval_episodes: int = 50
+    checkpoint_every: int = 0
+    reward_scale: float = 1.0
+    terminate: bool = False
+    threads: int | None = None
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.system not in SYSTEMS:
+            raise ValueError(f"unknown system {self.system!r}; expected one of {sorted(SYSTEMS)}.")
+        if (
+            not isinstance(self.sigma, (int, float))
+            or not math.isfinite(self.sigma)
+            or self.sigma < 0
+        ):
+            raise ValueError(f"sigma must be a finite number >= 0, got {self.sigma!r}.")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}.")
+        for name in ("total_steps", "num_envs", "eval_every", "eval_episodes"):
+            _positive_int(name, getattr(self, name))
+        if (
+            isinstance(self.checkpoint_every, bool)
+            or not isinstance(self.checkpoint_every, int)
+            or self.checkpoint_every < 0
+        ):
+            raise ValueError(
+                f"checkpoint_every must be an integer >= 0, got {self.checkpoint_every!r}."
+            )
+        _positive_float("reward_scale", self.reward_scale)
+        if self.threads is not None:
+            _positive_int("threads", self.threads)
+        if self.terminate and self.system in ("pendulum", "cartpole"):
+            raise ValueError(
+                f"terminate=True is the optional training termination of pendubot and "
+                f"quadrotor2d; {self.system!r} has none (the cart-pole always terminates)."
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["algo"] = self.algo
+        return out
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
+        """Fields (outside :attr:`resumable_changes`) where ``other`` differs from ``self``."""
+        mine, theirs = self.to_dict(), other.to_dict()
+        return {
+            k: (mine.get(k), theirs.get(k))
+            for k in sorted(set(mine) | set(theirs))
+            if k not in self.resumable_changes and mine.get(k) != theirs.get(k)
+        }
+
+
+@dataclass
+class SACConfig(TrainConfig):
+    """SDEC-SAC (the paper's practical SDEC) and its MLP-critic baseline.
+
+    Defaults follow the authors' settings where they serve (actor 2x256 ELU, log-std in [-5, 2],
+    Adam 3e-4, initial temperature 0.1 learned with target entropy ``-action_dim``, Polyak
+    ``tau = 0.005``, two critic heads, bandwidth 1, the features normalised by a LayerNorm with
+    a learnable gain and scaled by 10) and differ where this library's measurements say so
+    (batch 256 rather than 1024, a 1000-step warm-up; see benchmarks/RESULTS.md).
+
+    Attributes:
+        features: ``rff`` (random Fourier), ``nystrom`` or ``mlp`` (the SAC baseline critic).
+        num_features: spectral features ``m``.
+        num_landmarks: Nystrom landmarks (default: ``num_features``, the authors' choice).
+        bandwidth: kernel bandwidth.
+        kernel_alpha: the factorisation scale ``alpha`` of the features, in ``[0, 1)``.
+        normalize: the authors' LayerNorm normalisation of the features.
+        feature_scale: fixed multiplier of the (normalised) features.
+        num_critics: heads of the clipped double-Q ensemble.
+        critic_hidden: hidden widths of the MLP critic (``features = "mlp"``).
+        actor_hidden, actor_activation: the actor MLP.
+        actor_lr, critic_lr, alpha_lr: Adam learning rates.
+        alpha_init: initial temperature.
+        tau: Polyak coefficient of the target critic.
+        target_update_every: updates between two target updates.
+        batch_size: minibatch size.
+        buffer_size: replay capacity (frames).
+        warmup_steps: frames of uniformly random actions before learning starts (rounded up to
+            whole collection rounds of ``num_envs * steps_per_round`` frames).
+        steps_per_round: env steps per env between two rounds of updates.
+        updates_per_step: gradient updates per collected frame (the update-to-data ratio).
+    """
+
+    algo: ClassVar[str] = "sac"
+
+    features: str = "rff"
+    num_features: int = 512
+    num_landmarks: int | None = None
+    bandwidth: float = 1.0
+    kernel_alpha: float = 0.0
+    normalize: bool = True
+    feature_scale: float = 10.0
+    num_critics: int = 2
+    critic_hidden: tuple[int, ...] = (256, 256)
+    actor_hidden: tuple[int, ...] = (256, 256)
+    actor_activation: str = "elu"
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    alpha_init: float = 0.1
+    tau: float = 0.005
+    target_update_every: int = 1
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    warmup_steps: int = 1_000
+    steps_per_round: int = 25
+    updates_per_step: float = 1.0
+    compile: bool = field(default=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.features not in FEATURES:
+            raise ValueError(
+                f"unknown features {self.features!r}; expected one of {list(FEATURES)}."
+            )
+        self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
+        self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
+        for name in (
+            "num_features",
+            "num_critics",
+            "target_update_every",
+            "batch_size",
+            "buffer_size",
+            "steps_per_round",
+        ):
+            _positive_int(name, getattr(self, name))
+        if self.num_landmarks is not None:
+            _positive_int("num_landmarks", self.num_landmarks)
+            if self.num_landmarks < self.num_features:
+                raise ValueError(
+                    f"num_landmarks ({self.num_landmarks}) must be >= num_features "
+                    f"({self.num_features})."
+                )
+        for name in (
+            "bandwidth",
+            "feature_scale",
+            "actor_lr",
+            "critic_lr",
+            "alpha_lr",
+            "alpha_init",
+            "updates_per_step",
+        ):
+            _positive_float(name, getattr(self, name))
+        if not 0.0 <= self.kernel_alpha < 1.0:
+            raise ValueError(f"kernel_alpha must lie in [0, 1), got {self.kernel_alpha!r}.")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must lie in (0, 1], got {self.tau!r}.")
+        if (
+            isinstance(self.warmup_steps, bool)
+            or not isinstance(self.warmup_steps, int)
+            or self.warmup_steps < 0
+        ):
+            raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}.")
+
+
+_CONFIGS: dict[str, type[TrainConfig]] = {"sac": SACConfig}
+
+
+def register_config(cls: type[TrainConfig]) -> type[TrainConfig]:
+    """Registers a config class under its ``algo`` name (used when reading a run folder)."""
+    _CONFIGS[cls.algo] = cls
+    return cls
+
+
+def config_from_dict(data: dict[str, Any]) -> TrainConfig:
+    """Rebuilds a config from :meth:`TrainConfig.to_dict` output."""
+    data = dict(data)
+    algo = data.pop("algo", "sac")
+    if algo not in _CONFIGS:
+        raise ValueError(
+            f"unknown algorithm {algo!r} in the stored config; expected one of {sorted(_CONFIGS)}."
+        )
+    cls = _CONFIGS[algo]
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"the stored {algo} config has unknown fields {unknown}.")
+    return cls(**data)
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Reads a ``config.json`` written by :meth:`TrainConfig.save`."""
+    return config_from_dict(json.loads(Path(path).read_text()))

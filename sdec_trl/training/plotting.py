@@ -1,0 +1,79 @@
+"""Learning curves of one or more runs: mean and spread over seeds, to a PNG."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from sdec_trl.training.config import load_config
+from sdec_trl.training.run import RunDirectory, read_scalar
+
+__all__ = ["group_runs", "plot_runs"]
+
+
+def _label(config) -> str:
+    kind = getattr(config, "features", "")
+    return f"{config.algo} {kind} {config.system} sigma={config.sigma:g}".replace("  ", " ")
+
+
+def group_runs(run_dirs: Sequence[str | Path], metric: str = "eval/return_mean") -> dict:
+    """``label -> [(steps, values), ...]``: runs that differ only by seed share a label."""
+    groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
+    for run_dir in run_dirs:
+        run = RunDirectory(run_dir)
+        if not run.config_path.exists():
+            raise ValueError(f"{run_dir} is not a run folder (no config.json).")
+        rows = read_scalar(run_dir, metric)
+        if not rows:
+            raise ValueError(f"{run_dir} has no {metric!r} log yet.")
+        steps, values = (np.asarray(c, dtype=float) for c in zip(*rows))
+        groups[_label(load_config(run.config_path))].append((steps, values))
+    return dict(groups)
+
+
+def plot_runs(
+    run_dirs: Sequence[str | Path],
+    out: str | Path,
+    *,
+    metric: str = "eval/return_mean",
+    title: str | None = None,
+) -> Path:
+    """Plots ``metric`` against environment steps: per group, the mean over seeds and a band
+    between the lowest and highest seed (interpolated on the union of evaluation steps).
+
+    Returns:
+        The path of the written PNG.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = group_runs(run_dirs, metric)
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for label, curves in sorted(groups.items()):
+        grid = np.unique(np.concatenate([s for s, _ in curves]))
+        lo = max(s[0] for s, _ in curves)
+        hi = min(s[-1] for s, _ in curves)
+        grid = grid[(grid >= lo) & (grid <= hi)]
+        stacked = np.stack([np.interp(grid, s, v) for s, v in curves])
+        mean = stacked.mean(0)
+        (line,) = ax.plot(
+            grid, mean, label=f"{label} ({len(curves)} seed{'s' * (len(curves) > 1)})"
+        )
+        if len(curves) > 1:
+            ax.fill_between(grid, stacked.min(0), stacked.max(0), color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("evaluation return (50 episodes)" if metric == "eval/return_mean" else metric)
+    ax.set_title(title or "sdec-trl learning curves")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out

@@ -1,0 +1,220 @@
+"""The SDEC-SAC training pipeline (and its MLP-critic baseline), built from TorchRL pieces.
+
+ControlEnv (batched) -> Collector (warm-up with random actions) -> TensorDictReplayBuffer
+(LazyTensorStorage) -> SpectralSACLoss -> one Adam step for actor, critic and temperature ->
+SoftUpdate of the target critic; the shared :class:`~sdec_trl.training.trainer.Trainer` adds
+the evaluation protocol, CSV logs, checkpoints and the progress bar.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import RewardScaling, TransformedEnv
+from torchrl.objectives import SoftUpdate
+
+from sdec_trl.envs import ControlEnv
+from sdec_trl.losses import SpectralSACLoss
+from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
+from sdec_trl.training.config import SACConfig
+from sdec_trl.training.trainer import Trainer
+from sdec_trl.transforms import NystromFeatures, RandomFourierFeatures
+
+__all__ = ["SACTrainer", "make_sac_components"]
+
+
+def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any]:
+    """The actor, critic and loss of a SAC run (no environment): what ``eval`` also rebuilds."""
+    actor = make_actor(
+        system, hidden=config.actor_hidden, activation=config.actor_activation, device=device
+    )
+    if config.features == "mlp":
+        critic = MLPCritic(system.obs_dim, system.action_dim, hidden=config.critic_hidden)
+        in_keys = ["observation", "action"]
+    else:
+        if config.features == "rff":
+            features = RandomFourierFeatures(
+                system,
+                config.num_features,
+                bandwidth=config.bandwidth,
+                alpha=config.kernel_alpha,
+                seed=config.seed + 1,
+            )
+        else:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                features = NystromFeatures(
+                    system,
+                    config.num_features,
+                    num_landmarks=config.num_landmarks or config.num_features,
+                    bandwidth=config.bandwidth,
+                    alpha=config.kernel_alpha,
+                    seed=config.seed + 1,
+                )
+            for w in caught:  # re-emit the floored-eigenvalue warning once, from here
+                warnings.warn(str(w.message), w.category, stacklevel=2)
+        critic = SpectralCritic(
+            features,
+            normalize=config.normalize,
+            scale=config.feature_scale,
+            reward_scale=config.reward_scale,
+        )
+        in_keys = ["state", "action"]
+    qvalue = TensorDictModule(critic, in_keys=in_keys, out_keys=["state_action_value"]).to(device)
+    loss = SpectralSACLoss(
+        actor,
+        qvalue,
+        num_qvalue_nets=config.num_critics,
+        alpha_init=config.alpha_init,
+        loss_function="l2",
+    )
+    loss.make_value_estimator(gamma=system.gamma)
+    return {"actor": actor, "critic": qvalue, "loss": loss}
+
+
+class SACTrainer(Trainer):
+    """Trains SDEC-SAC (``features = "rff" | "nystrom"``) or the MLP baseline (``"mlp"``).
+
+    Args:
+        config (SACConfig): the run's configuration.
+        run_dir (str or Path): the run folder.
+        resume, overwrite, progress: see :class:`~sdec_trl.training.trainer.Trainer`.
+
+    Examples:
+        >>> import tempfile
+        >>> from sdec_trl.training import SACConfig, SACTrainer
+        >>> config = SACConfig(system="pendulum", total_steps=400, warmup_steps=200, num_envs=4,
+        ...                    eval_every=400, eval_episodes=4, num_features=64, batch_size=32,
+        ...                    actor_hidden=(32, 32), threads=1)
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     summary = SACTrainer(config, tmp, progress=False).train()
+        >>> summary["frames"]
+        400
+    """
+
+    config_class = SACConfig
+
+    def build(self) -> None:
+        cfg, system, device = self.config, self.train_system, self.device
+        base = ControlEnv(system, num_envs=cfg.num_envs, device=device, seed=cfg.seed)
+        self.base_env = base
+        env = base
+        if cfg.reward_scale != 1.0:
+            env = TransformedEnv(base, RewardScaling(loc=0.0, scale=cfg.reward_scale))
+        self.env = env
+        parts = make_sac_components(cfg, system, device=device)
+        self.actor, self.critic, self.loss = parts["actor"], parts["critic"], parts["loss"]
+        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
+        loss = self.loss
+        groups = [
+            {"params": _trainable(loss.actor_network_params), "lr": cfg.actor_lr},
+            {"params": _trainable(loss.qvalue_network_params), "lr": cfg.critic_lr},
+            {"params": [loss.log_alpha], "lr": cfg.alpha_lr},
+        ]
+        self.optimizer = torch.optim.Adam(groups, fused=device.type in ("cpu", "cuda"))
+        # no batch_size here: each round draws all its minibatches at once (see train_round)
+        self.replay_buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(cfg.buffer_size, device=device)
+        )
+        frames_per_batch = cfg.num_envs * cfg.steps_per_round
+        # the warm-up covers whole collection rounds (the Collector would round it up anyway)
+        self.warmup_frames = -(-cfg.warmup_steps // frames_per_batch) * frames_per_batch
+        self.collector = Collector(
+            env,
+            self.actor,
+            frames_per_batch=frames_per_batch,
+            total_frames=-1,
+            init_random_frames=self.warmup_frames,
+            device=device,
+            auto_register_policy_transforms=False,
+        )
+        self._batches = iter(self.collector)
+        self.num_updates = 0
+        self._update_credit = 0.0
+
+    def policy(self):
+        return self.actor
+
+    def _update(self, batch) -> dict[str, torch.Tensor]:
+        out = self.loss(batch)
+        losses = {k: out[k] for k in ("loss_actor", "loss_qvalue", "loss_alpha")}
+        self.check_finite(losses, f"update {self.num_updates + 1}", self.frames, self.run)
+        self.optimizer.zero_grad(set_to_none=True)
+        sum(losses.values()).backward()
+        self.optimizer.step()
+        self.num_updates += 1
+        if self.num_updates % self.config.target_update_every == 0:
+            self.target_updater.step()
+        return out
+
+    def train_round(self) -> dict[str, float]:
+        cfg = self.config
+        batch = next(self._batches)
+        frames = batch.numel()
+        self.frames += frames
+        self.replay_buffer.extend(batch.reshape(-1))
+        if self.frames <= self.warmup_frames or len(self.replay_buffer) < cfg.batch_size:
+            return {}
+        self._update_credit += cfg.updates_per_step * frames
+        n = int(self._update_credit)
+        self._update_credit -= n
+        if n == 0:
+            return {}
+        # one draw of n minibatches (i.i.d. with replacement, as n separate draws would be)
+        samples = self.replay_buffer.sample(n * cfg.batch_size).reshape(n, cfg.batch_size)
+        totals: dict[str, torch.Tensor] = {}
+        for i in range(n):
+            out = self._update(samples[i])
+            for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
+                totals[key] = totals.get(key, 0.0) + out[key].detach()
+        self.collector.update_policy_weights_()
+        metrics = {f"train/{k}": float(v) / n for k, v in totals.items()}
+        metrics["train/updates"] = float(self.num_updates)
+        return metrics
+
+    def algo_state_dict(self) -> dict[str, Any]:
+        rng = self.base_env.rng.get_state()
+        return {
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "target_updater": self.target_updater.state_dict(),
+            "replay_buffer": self.replay_buffer.state_dict(),
+            "collector": {
+                k: v for k, v in self.collector.state_dict().items() if k in ("frames", "iter")
+            },
+            "carrier": self.collector._carrier.clone(),
+            "env_rng": rng,
+            "num_updates": self.num_updates,
+            "update_credit": self._update_credit,
+        }
+
+    def load_algo_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.target_updater.load_state_dict(state["target_updater"])
+        self.replay_buffer.load_state_dict(state["replay_buffer"])
+        self.collector._frames = state["collector"]["frames"]
+        self.collector._iter = state["collector"]["iter"]
+        # The collector carries the environments' current step (state, observation, step
+        # counter) between batches; restore it so the resumed run continues those episodes.
+        self.collector._carrier.update(state["carrier"].to(self.device), inplace=True)
+        self.base_env.rng.set_state(state["env_rng"])
+        self.num_updates = int(state["num_updates"])
+        self._update_credit = float(state["update_credit"])
+
+    def close(self) -> None:
+        if not self.collector.closed:
+            self.collector.shutdown()
+
+
+def _trainable(params) -> list[torch.nn.Parameter]:
+    return [
+        p
+        for p in params.values(True, True)
+        if isinstance(p, torch.nn.Parameter) and p.requires_grad
+    ]

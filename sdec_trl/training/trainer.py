@@ -1,0 +1,242 @@
+"""The training driver every algorithm shares: run folder, seeding, evaluation, logs, checkpoints.
+
+An algorithm subclasses :class:`Trainer` and implements four things: :meth:`Trainer.build`
+(modules, loss, optimiser, collector), :meth:`Trainer.train_round` (collect, update; advance
+``self.frames``), :meth:`Trainer.policy` (what the evaluation protocol runs) and the pair
+:meth:`Trainer.algo_state_dict` / :meth:`Trainer.load_algo_state_dict`. Everything else (the
+run folder and its refusal to clobber another run, resuming exactly, the 50-episode evaluation,
+CSV logging with TorchRL's CSVLogger, atomic checkpoints, the progress bar, the stop on a
+non-finite loss) lives here once.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.record.loggers import CSVLogger
+
+from sdec_trl.systems import make_system
+from sdec_trl.training.config import TrainConfig
+from sdec_trl.training.evaluation import EvaluationResult, evaluate_policy
+from sdec_trl.training.run import LOG_NAME, RunDirectory
+
+__all__ = ["Trainer", "TrainingDivergedError"]
+
+
+class TrainingDivergedError(RuntimeError):
+    """A loss became non-finite; the last good checkpoint is kept."""
+
+
+class Trainer:
+    """Base class of the training pipelines (SDEC-SAC, Algorithm 1).
+
+    Args:
+        config (TrainConfig): the run's configuration.
+        run_dir (str or Path): the run folder (created; refused if it holds another run).
+        resume (bool, optional): continue the run in ``run_dir`` from its checkpoint.
+        overwrite (bool, optional): replace whatever ``run_dir`` holds.
+        progress (bool, optional): show a tqdm progress bar. Defaults to True.
+    """
+
+    config_class: type[TrainConfig] = TrainConfig
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        run_dir: str | Path,
+        *,
+        resume: bool = False,
+        overwrite: bool = False,
+        progress: bool = True,
+    ) -> None:
+        if not isinstance(config, self.config_class):
+            raise ValueError(
+                f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config).__name__}."
+            )
+        self.config = config
+        self.run, checkpoint = RunDirectory.prepare(
+            run_dir, config, resume=resume, overwrite=overwrite
+        )
+        self.progress = progress
+        if config.threads is not None:
+            torch.set_num_threads(config.threads)
+        torch.manual_seed(config.seed)
+        self.device = torch.device(config.device)
+        options = {"terminate": True} if config.terminate else {}
+        self.train_system = make_system(config.system, config.sigma, **options)
+        self.eval_system = make_system(config.system, config.sigma)
+        self.frames = 0
+        self.elapsed = 0.0
+        self.last_eval_frames = -1
+        self.evaluations: list[dict[str, float]] = []
+        self.build()
+        if checkpoint is not None:
+            self._restore(checkpoint)
+        else:
+            self.run.truncate_logs(-1)
+        self.logger = CSVLogger(LOG_NAME, log_dir=str(self.run.path))
+
+    # ------------------------------------------------------------------ algorithm API
+    def build(self) -> None:
+        """Creates the environment, modules, loss, optimiser and collector."""
+        raise NotImplementedError
+
+    def train_round(self) -> dict[str, float]:
+        """Collects one batch, runs the updates; advances ``self.frames``; returns metrics."""
+        raise NotImplementedError
+
+    def policy(self):
+        """The module the evaluation protocol runs (deterministic mode)."""
+        raise NotImplementedError
+
+    def algo_state_dict(self) -> dict[str, Any]:
+        """Everything the algorithm needs to resume exactly."""
+        raise NotImplementedError
+
+    def load_algo_state_dict(self, state: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "config": self.config.to_dict(),
+            "frames": self.frames,
+            "elapsed": self.elapsed,
+            "last_eval_frames": self.last_eval_frames,
+            "evaluations": list(self.evaluations),
+            "torch_rng": torch.get_rng_state(),
+            "algo": self.algo_state_dict(),
+            "version": 1,
+        }
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        self.frames = int(state["frames"])
+        self.elapsed = float(state["elapsed"])
+        self.last_eval_frames = int(state["last_eval_frames"])
+        self.evaluations = list(state["evaluations"])
+        self.load_algo_state_dict(state["algo"])
+        torch.set_rng_state(state["torch_rng"])
+        self.run.truncate_logs(self.frames)
+
+    def save_checkpoint(self) -> Path:
+        return self.run.save_checkpoint(self.state_dict())
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self) -> EvaluationResult:
+        """The protocol of ../shared/SYSTEMS.md on the noise-level system, reward scale 1."""
+        return evaluate_policy(
+            self.policy(),
+            self.eval_system,
+            num_episodes=self.config.eval_episodes,
+            device=self.device,
+        )
+
+    def _evaluate_and_log(self) -> EvaluationResult:
+        result = self.evaluate()
+        self.last_eval_frames = self.frames
+        record = {
+            "frames": self.frames,
+            "mean": result.mean,
+            "std": result.std,
+            "elapsed": self.elapsed,
+        }
+        self.evaluations.append(record)
+        self.logger.log_scalar("eval/return_mean", result.mean, step=self.frames)
+        self.logger.log_scalar("eval/return_std", result.std, step=self.frames)
+        self.logger.log_scalar("time/elapsed_s", self.elapsed, step=self.frames)
+        return result
+
+    # ------------------------------------------------------------------ driver
+    def train(self) -> dict[str, Any]:
+        """Trains until ``config.total_steps`` frames; returns a summary.
+
+        Evaluates (and checkpoints) whenever the frame count crosses a multiple of
+        ``eval_every``, checkpoints every ``checkpoint_every`` frames, and evaluates and
+        checkpoints once more at the end.
+
+        Raises:
+            TrainingDivergedError: on a non-finite loss (no checkpoint is written after it).
+        """
+        cfg = self.config
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(
+                total=cfg.total_steps,
+                initial=min(self.frames, cfg.total_steps),
+                unit="frame",
+                desc=f"{cfg.algo} {cfg.system}",
+                dynamic_ncols=True,
+            )
+        last_ckpt = self.frames
+        try:
+            while self.frames < cfg.total_steps:
+                before = self.frames
+                t0 = time.perf_counter()
+                metrics = self.train_round()
+                self.elapsed += time.perf_counter() - t0
+                for name, value in metrics.items():
+                    self.logger.log_scalar(name, value, step=self.frames)
+                crossed_eval = self.frames // cfg.eval_every > before // cfg.eval_every
+                if crossed_eval:
+                    t0 = time.perf_counter()
+                    result = self._evaluate_and_log()
+                    self.elapsed += time.perf_counter() - t0
+                    self.save_checkpoint()
+                    last_ckpt = self.frames
+                    if bar is not None:
+                        bar.set_postfix(eval=f"{result.mean:.1f}", refresh=False)
+                elif cfg.checkpoint_every and self.frames - last_ckpt >= cfg.checkpoint_every:
+                    self.save_checkpoint()
+                    last_ckpt = self.frames
+                if bar is not None:
+                    bar.update(min(self.frames, cfg.total_steps) - min(before, cfg.total_steps))
+            if self.last_eval_frames != self.frames:
+                t0 = time.perf_counter()
+                self._evaluate_and_log()
+                self.elapsed += time.perf_counter() - t0
+                self.save_checkpoint()
+            elif last_ckpt != self.frames:
+                self.save_checkpoint()
+        finally:
+            if bar is not None:
+                bar.close()
+            self.close()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        last = self.evaluations[-1] if self.evaluations else {}
+        return {
+            "run_dir": str(self.run.path),
+            "frames": self.frames,
+            "elapsed_s": self.elapsed,
+            "final_return_mean": last.get("mean", math.nan),
+            "final_return_std": last.get("std", math.nan),
+            "evaluations": list(self.evaluations),
+        }
+
+    def close(self) -> None:
+        """Releases the collector and environments (subclasses extend it)."""
+
+    @staticmethod
+    def check_finite(
+        losses: dict[str, torch.Tensor], what: str, frames: int, run: RunDirectory
+    ) -> None:
+        """Raises :class:`TrainingDivergedError` if any loss is not finite."""
+        total = sum(v.detach() for v in losses.values())
+        if not bool(torch.isfinite(total)):
+            values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in losses.items())
+            kept = (
+                f"the last good checkpoint is kept at {run.checkpoint_path}"
+                if run.checkpoint_path.exists()
+                else "no checkpoint had been written yet"
+            )
+            raise TrainingDivergedError(
+                f"non-finite loss at {what}, frame {frames} ({values}); training stopped and "
+                f"{kept}. Lower the learning rates, the feature scale or kernel_alpha."
+            )

@@ -1,0 +1,226 @@
+"""SDEC-SAC's loss: the same numbers as TorchRL's SACLoss, a hand computation, the gradients."""
+
+import math
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from sdec_trl import make_env
+from sdec_trl.losses import SpectralSACLoss
+from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor, tanh_normal_rsample
+from sdec_trl.transforms import NystromFeatures, RandomFourierFeatures
+
+ENV = make_env("pendulum", num_envs=4, sigma=1.0, seed=0)
+
+
+def batch(n_steps=8):
+    torch.manual_seed(1)
+    data = ENV.rollout(n_steps, break_when_any_done=False).reshape(-1)
+    data["next", "terminated"][::5] = True  # some terminal transitions
+    return data
+
+
+def spectral_loss(kind="rff", normalize=False, m=32, **kw):
+    system = ENV.system
+    if kind == "rff":
+        feats = RandomFourierFeatures(system, m, seed=0)
+    else:
+        feats = NystromFeatures(system, m, num_landmarks=2 * m, seed=0)
+    critic = TensorDictModule(
+        SpectralCritic(feats, normalize=normalize, scale=3.0 if normalize else 1.0),
+        in_keys=["state", "action"],
+        out_keys=["state_action_value"],
+    )
+    torch.manual_seed(2)
+    loss = SpectralSACLoss(make_actor(system, hidden=(32, 32)), critic, **kw)
+    loss.make_value_estimator(gamma=0.97)
+    SoftUpdate(loss, tau=0.01)  # a target updater, as in training
+    return loss
+
+
+def mlp_loss():
+    critic = TensorDictModule(
+        MLPCritic(3, 1, hidden=(16, 16)),
+        in_keys=["observation", "action"],
+        out_keys=["state_action_value"],
+    )
+    torch.manual_seed(2)
+    loss = SpectralSACLoss(make_actor(ENV.system, hidden=(32, 32)), critic)
+    loss.make_value_estimator(gamma=0.97)
+    SoftUpdate(loss, tau=0.01)
+    return loss
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: spectral_loss("rff"),
+        lambda: spectral_loss("nystrom", normalize=True),
+        lambda: spectral_loss("rff", num_qvalue_nets=3),
+        mlp_loss,
+    ],
+)
+def test_forward_equals_torchrl_sacloss_forward(make):
+    loss = make()
+    td = batch()
+    torch.manual_seed(5)
+    ours = loss(td.clone())
+    torch.manual_seed(5)
+    ref = SACLoss.forward(loss, td.clone())
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
+        torch.testing.assert_close(ours[key], ref[key], rtol=1e-5, atol=1e-5, msg=key)
+
+
+def test_losses_match_a_hand_computation_on_a_tiny_batch():
+    system = ENV.system
+    feats = RandomFourierFeatures(system, 4, seed=3)
+    critic_module = SpectralCritic(feats)
+    critic = TensorDictModule(
+        critic_module, in_keys=["state", "action"], out_keys=["state_action_value"]
+    )
+    torch.manual_seed(0)
+    actor = make_actor(system, hidden=(8,))
+    loss = SpectralSACLoss(actor, critic, num_qvalue_nets=2, alpha_init=0.3)
+    loss.make_value_estimator(gamma=0.9)
+    SoftUpdate(loss, tau=0.01)
+    td = batch()[:3]
+    td["next", "terminated"][:] = torch.tensor([[False], [True], [False]])
+    torch.manual_seed(7)
+    out = loss(td.clone())
+
+    # by hand: heads w_j, b_j; features psi(obs(f(s, a))); Q_j = r(s, a) + gamma_c (w_j psi + b_j)
+    heads = loss.qvalue_network_params["module", "head"]
+    targets = loss.target_qvalue_network_params["module", "head"]
+    gc = system.gamma
+
+    def q(params, s, a, j):
+        psi = feats.feature_map(system.observe(system.dynamics(s, a)))
+        return system.reward(s, a) + gc * (psi @ params["weight"][j, 0] + params["bias"][j, 0])
+
+    def pi(obs, eps):
+        loc, scale = actor.module[0].module(obs)
+        u = loc + scale * eps
+        a = 2.0 * torch.tanh(u)
+        logp = torch.distributions.Normal(loc, scale).log_prob(u) - torch.log(
+            2.0 * (1 - torch.tanh(u) ** 2)
+        )
+        return a, logp.sum(-1)
+
+    torch.manual_seed(7)
+    eps_next = torch.randn(3, 1)
+    eps = torch.randn(3, 1)
+    alpha = 0.3
+    s, a, r = td["state"], td["action"], td["next", "reward"][:, 0]
+    s2, o, o2 = td["next", "state"], td["observation"], td["next", "observation"]
+    a2, logp2 = pi(o2, eps_next)
+    v2 = torch.minimum(q(targets, s2, a2, 0), q(targets, s2, a2, 1)) - alpha * logp2
+    y = r + 0.9 * torch.tensor([1.0, 0.0, 1.0]) * v2
+    lq = ((q(heads, s, a, 0) - y) ** 2).mean() + ((q(heads, s, a, 1) - y) ** 2).mean()
+    a1, logp1 = pi(o, eps)
+    la = (alpha * logp1 - torch.minimum(q(heads, s, a1, 0), q(heads, s, a1, 1))).mean()
+    lalpha = (-math.log(alpha) * (logp1 + (-1.0))).mean()  # target entropy -action_dim = -1
+    torch.testing.assert_close(out["loss_qvalue"], lq.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["loss_actor"], la.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["loss_alpha"], lalpha.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["entropy"], -logp1.mean().detach(), rtol=1e-5, atol=1e-5)
+
+
+def test_each_loss_moves_only_its_own_parameters():
+    loss = spectral_loss()
+    out = loss(batch())
+    actor = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    critic = [p for p in loss.qvalue_network_params.values(True, True) if p.requires_grad]
+    for name, owners in (
+        ("loss_actor", actor),
+        ("loss_qvalue", critic),
+        ("loss_alpha", [loss.log_alpha]),
+    ):
+        everything = actor + critic + [loss.log_alpha]
+        grads = torch.autograd.grad(out[name], everything, retain_graph=True, allow_unused=True)
+        for p, g in zip(everything, grads):
+            moved = g is not None and bool(g.abs().sum() > 0)
+            assert moved == any(p is o for o in owners), name
+
+
+def test_ensemble_heads_equal_single_head_evaluations():
+    for loss in (spectral_loss(normalize=True, kind="nystrom"), mlp_loss()):
+        td = batch()
+        module = loss.qvalue_network.module
+        in_key = loss.qvalue_network.in_keys[0]
+        params = loss.qvalue_network_params["module"]
+        joint = module.ensemble_forward(td[in_key], td["action"], params)
+        for j in range(joint.shape[0]):
+            with params[j].to_module(module):
+                torch.testing.assert_close(joint[j], module(td[in_key], td["action"]))
+
+
+def test_heads_are_initialised_differently():
+    loss = spectral_loss()
+    w = loss.qvalue_network_params["module", "head", "weight"]
+    assert not torch.allclose(w[0], w[1])
+
+
+def test_tanh_normal_rsample_matches_torchrl_tanhnormal():
+    from torchrl.modules import TanhNormal
+
+    loc, scale = torch.randn(50, 2), torch.rand(50, 2) + 0.05
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
+    torch.manual_seed(0)
+    dist = TanhNormal(loc, scale, low=low, high=high)
+    ref = dist.rsample()
+    torch.manual_seed(0)
+    action, log_prob = tanh_normal_rsample(loc, scale, low, high, torch.randn(50, 2))
+    torch.testing.assert_close(action, ref)
+    # TorchRL recovers u = atanh(a) from the action, which loses digits where tanh saturates;
+    # away from saturation the two agree, and everywhere ours equals the closed form in u
+    unsaturated = (torch.tanh(loc + scale * _noise(0, (50, 2))).abs() < 0.999).all(-1)
+    torch.testing.assert_close(
+        log_prob[unsaturated], dist.log_prob(ref)[unsaturated], rtol=1e-4, atol=1e-4
+    )
+    u = (loc + scale * _noise(0, (50, 2))).double()
+    normal = torch.distributions.Normal(loc.double(), scale.double())
+    exact = (
+        normal.log_prob(u) - torch.log(0.5 * (high - low).double() * (1 - torch.tanh(u) ** 2))
+    ).sum(-1)
+    torch.testing.assert_close(log_prob.double(), exact, rtol=1e-5, atol=1e-5)
+
+
+def _noise(seed, shape):
+    torch.manual_seed(seed)
+    return torch.randn(shape)
+
+
+def test_keys_are_configurable_with_set_keys():
+    loss = spectral_loss()
+    td = batch()
+    torch.manual_seed(0)
+    expected = loss(td.clone())
+    td.rename_key_(("next", "reward"), ("next", "r"))
+    loss.set_keys(reward="r")
+    torch.manual_seed(0)
+    got = loss(td)
+    torch.testing.assert_close(got["loss_qvalue"], expected["loss_qvalue"])
+
+
+def test_bad_input():
+    actor = make_actor(ENV.system)
+    mlp = TensorDictModule(
+        torch.nn.Linear(4, 1), in_keys=["observation"], out_keys=["state_action_value"]
+    )
+    with pytest.raises(
+        ValueError, match="must be a TensorDictModule wrapping a SpectralCritic or an MLPCritic"
+    ):
+        SpectralSACLoss(actor, mlp)
+    critic = TensorDictModule(
+        SpectralCritic(RandomFourierFeatures(ENV.system, 8, seed=0)),
+        in_keys=["state", "action"],
+        out_keys=["state_action_value"],
+    )
+    with pytest.raises(ValueError, match="loss_function must be"):
+        SpectralSACLoss(actor, critic, loss_function="huber")
+    with pytest.raises(ValueError, match="num_qvalue_nets must be an integer >= 1"):
+        SpectralSACLoss(actor, critic, num_qvalue_nets=0)
+    with pytest.raises(ValueError, match="features must be a SpectralFeatures"):
+        SpectralCritic(torch.nn.Linear(3, 3))

@@ -1,0 +1,205 @@
+"""The SAC training pipeline: learning, exact resume, run-folder safety, divergence, the CLI."""
+
+import json
+
+import pytest
+import torch
+
+from sdec_trl import make_system
+from sdec_trl.cli import main
+from sdec_trl.training import (
+    SACConfig,
+    SACTrainer,
+    TrainingDivergedError,
+    evaluate_policy,
+    read_scalar,
+)
+
+
+def tiny(**over):
+    kw = dict(
+        system="pendulum",
+        total_steps=800,
+        warmup_steps=200,
+        num_envs=4,
+        steps_per_round=25,
+        eval_every=400,
+        eval_episodes=4,
+        num_features=32,
+        actor_hidden=(32, 32),
+        critic_hidden=(32, 32),
+        batch_size=32,
+        threads=1,
+    )
+    kw.update(over)
+    return SACConfig(**kw)
+
+
+def test_short_training_beats_a_random_policy_by_a_wide_margin(tmp_path):
+    config = SACConfig(
+        system="pendulum",
+        sigma=0.0,
+        total_steps=4000,
+        warmup_steps=500,
+        eval_every=4000,
+        num_envs=8,
+        num_features=256,
+        seed=0,
+        threads=1,
+    )
+    trainer = SACTrainer(config, tmp_path / "run", progress=False)
+    summary = trainer.train()
+    random_policy = _uniform_policy(make_system("pendulum"))
+    baseline = evaluate_policy(random_policy, make_system("pendulum"))
+    assert baseline.mean < -1000
+    assert summary["final_return_mean"] > baseline.mean + 500
+    assert summary["final_return_mean"] > -600
+
+
+def _uniform_policy(system):
+    from tensordict.nn import TensorDictModule
+
+    gen = torch.Generator().manual_seed(0)
+
+    def act(obs):
+        u = torch.rand(*obs.shape[:-1], 1, generator=gen)
+        return system.action_low.float() + u * (system.action_high - system.action_low).float()
+
+    return TensorDictModule(act, in_keys=["observation"], out_keys=["action"])
+
+
+@pytest.mark.parametrize("features", ["rff", "nystrom", "mlp"])
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, features):
+    full = SACTrainer(tiny(features=features), tmp_path / "full", progress=False)
+    full.train()
+    half = SACTrainer(tiny(features=features, total_steps=400), tmp_path / "half", progress=False)
+    half.train()
+    resumed = SACTrainer(tiny(features=features), tmp_path / "half", resume=True, progress=False)
+    assert resumed.frames == 400
+    resumed.train()
+    a, b = full.loss.state_dict(), resumed.loss.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert [e["mean"] for e in full.evaluations] == [e["mean"] for e in resumed.evaluations]
+    assert read_scalar(tmp_path / "full", "eval/return_mean") == read_scalar(
+        tmp_path / "half", "eval/return_mean"
+    )
+    assert read_scalar(tmp_path / "full", "train/loss_qvalue") == read_scalar(
+        tmp_path / "half", "train/loss_qvalue"
+    )
+
+
+def test_run_folder_is_protected(tmp_path):
+    SACTrainer(tiny(total_steps=400), tmp_path / "run", progress=False).train()
+    with pytest.raises(
+        ValueError, match=r"already holds a sac run on 'pendulum'.*--resume.*--overwrite"
+    ):
+        SACTrainer(tiny(), tmp_path / "run", progress=False)
+    with pytest.raises(
+        ValueError,
+        match=r"another configuration \(features: 'rff' \(checkpoint\) vs 'mlp' \(requested\)\)",
+    ):
+        SACTrainer(tiny(features="mlp"), tmp_path / "run", resume=True, progress=False)
+    with pytest.raises(ValueError, match="mutually exclusive"):
+        SACTrainer(tiny(), tmp_path / "run", resume=True, overwrite=True, progress=False)
+    with pytest.raises(ValueError, match="cannot resume"):
+        SACTrainer(tiny(), tmp_path / "empty", resume=True, progress=False)
+    fresh = SACTrainer(tiny(seed=3), tmp_path / "run", overwrite=True, progress=False)
+    assert fresh.frames == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["seed"] == 3
+    assert read_scalar(tmp_path / "run", "eval/return_mean") == []
+
+
+def test_non_finite_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path):
+    trainer = SACTrainer(tiny(total_steps=400), tmp_path / "run", progress=False)
+    trainer.train()
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    before = ckpt.read_bytes()
+    resumed = SACTrainer(tiny(), tmp_path / "run", resume=True, progress=False)
+    with torch.no_grad():
+        resumed.loss.qvalue_network_params["module", "head", "weight"].fill_(float("nan"))
+    with pytest.raises(
+        TrainingDivergedError,
+        match=r"non-finite loss at update \d+, frame \d+ .*last good checkpoint is kept",
+    ):
+        resumed.train()
+    assert ckpt.read_bytes() == before
+
+
+def test_config_validation():
+    with pytest.raises(
+        ValueError, match=r"unknown features 'kernel'; expected one of \['rff', 'nystrom', 'mlp'\]"
+    ):
+        SACConfig(features="kernel")
+    with pytest.raises(ValueError, match="unknown system 'acrobot'"):
+        SACConfig(system="acrobot")
+    with pytest.raises(ValueError, match=r"num_landmarks \(16\) must be >= num_features \(32\)"):
+        SACConfig(features="nystrom", num_features=32, num_landmarks=16)
+    with pytest.raises(ValueError, match=r"kernel_alpha must lie in \[0, 1\)"):
+        SACConfig(kernel_alpha=1.0)
+    with pytest.raises(ValueError, match="terminate=True is the optional training termination"):
+        SACConfig(system="pendulum", terminate=True)
+
+
+def test_reward_scaling_reaches_the_critic_and_not_the_evaluation(tmp_path):
+    trainer = SACTrainer(tiny(reward_scale=0.3, total_steps=400), tmp_path / "run", progress=False)
+    assert trainer.critic.module.reward_scale == 0.3
+    td = trainer.env.rollout(3)
+    torch.testing.assert_close(
+        td["next", "reward"][..., 0], 0.3 * trainer.train_system.reward(td["state"], td["action"])
+    )
+    trainer.train()  # the evaluation runs the unscaled system
+    assert trainer.eval_system.reward is not None
+
+
+def test_cli_train_eval_plot_end_to_end(tmp_path, capsys):
+    run = tmp_path / "cli_run"
+    common = [
+        "--system",
+        "pendulum",
+        "--features",
+        "nystrom",
+        "--num-features",
+        "32",
+        "--warmup",
+        "200",
+        "--num-envs",
+        "4",
+        "--eval-every",
+        "400",
+        "--eval-episodes",
+        "4",
+        "--batch-size",
+        "32",
+        "--actor-hidden",
+        "32",
+        "32",
+        "--seed",
+        "1",
+        "--out",
+        str(run),
+        "--no-progress",
+        "--threads",
+        "1",
+    ]
+    args = ["train", "--steps", "400", *common]
+    assert main(args) == 0
+    assert "final evaluation return" in capsys.readouterr().out
+    assert main(args) == 2  # the folder holds a run now
+    assert "already holds" in capsys.readouterr().err
+    assert main(["train", "--steps", "800", *common, "--resume"]) == 0
+    assert read_scalar(run, "eval/return_mean")[-1][0] == 800
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "6"]) == 0
+    out = capsys.readouterr().out
+    assert "over 6 episodes" in out and "return" in out
+    rows = (run / "evaluations.csv").read_text().splitlines()
+    assert rows[0].startswith("time,source,system,sigma,episodes,mean,std") and len(rows) == 2
+    png = tmp_path / "curves.png"
+    assert main(["plot", str(run), "--out", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert main(["train", "--features", "kernel", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown features 'kernel'" in capsys.readouterr().err
+    assert main(["eval", str(tmp_path / "nothing")]) == 2
+    assert "not a run folder" in capsys.readouterr().err
