@@ -1,5 +1,7 @@
 """A user's ControlSystem from plain torch functions, and its validation at construction."""
 
+import math
+
 import pytest
 import torch
 
@@ -144,3 +146,38 @@ def test_env_raises_on_non_finite_action():
         ValueError, match=r"not finite at env indices \[1\].*action itself was not finite"
     ):
         env.step(td)
+
+
+def test_state_error_wraps_only_the_angle_coordinates():
+    system = build(angle_coordinates=[0])
+    assert system.angle_coordinates == (0,)
+    x = torch.tensor([[2 * math.pi + 0.25, 7.0], [-math.pi - 0.5, -7.0]], dtype=torch.float64)
+    ref = torch.tensor([0.0, 1.0], dtype=torch.float64)
+    err = system.state_error(x, ref)
+    torch.testing.assert_close(
+        err, torch.tensor([[0.25, 6.0], [math.pi - 0.5, -8.0]], dtype=torch.float64)
+    )
+    # the plain difference without angle coordinates
+    torch.testing.assert_close(build().state_error(x, ref), x - ref)
+    assert build().angle_coordinates is None
+    # differentiable, slope 1, and batched against a batch of references
+    y = x.clone().requires_grad_(True)
+    system.state_error(y, x.flip(0)).sum().backward()
+    torch.testing.assert_close(y.grad, torch.ones_like(x))
+
+
+@pytest.mark.parametrize(
+    "value,match",
+    [
+        ([2], r"angle_coordinates must be a sequence of unique integers in \[0, 2\)"),
+        ([-1], r"angle_coordinates must be a sequence of unique integers in \[0, 2\)"),
+        ([0, 0], r"got the repeated indices \[0, 0\]"),
+        ([0.5], r"angle_coordinates must be a sequence of unique integers"),
+        ([True], r"angle_coordinates must be a sequence of unique integers"),
+        ("0", r"angle_coordinates must be a sequence of unique integers"),
+        (0, r"angle_coordinates must be a sequence of unique integers"),
+    ],
+)
+def test_angle_coordinates_are_validated_at_construction(value, match):
+    with pytest.raises(ValueError, match=match):
+        build(angle_coordinates=value)

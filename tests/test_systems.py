@@ -164,3 +164,27 @@ def test_optional_termination():
     s[3, 4] = math.radians(86)
     assert quad.is_failure(s).tolist() == [False, True, True, True]
     assert not make_system("quadrotor2d").has_termination
+
+
+@pytest.mark.parametrize(
+    "name,angles",
+    [("pendulum", (0,)), ("pendubot", (0, 1)), ("cartpole", (2,)), ("quadrotor2d", (4,))],
+)
+def test_angle_coordinates_of_the_builtins(name, angles):
+    system = make_system(name)
+    assert system.angle_coordinates == angles
+    # a full turn of every angle is the same configuration: zero error about the target
+    turn = torch.zeros(system.state_dim, dtype=torch.float64)
+    turn[list(angles)] = 2 * math.pi
+    x = (system.target_state + turn)[None]
+    torch.testing.assert_close(system.state_error(x, system.target_state), torch.zeros_like(x))
+    # and the physics agrees: the observation, reward and dynamics are 2 pi-periodic there
+    u = system.target_action[None]
+    torch.testing.assert_close(system.observe(x), system.observe(system.target_state[None]))
+    torch.testing.assert_close(system.reward(x, u), system.reward(system.target_state[None], u))
+    # non-angle coordinates are plain differences
+    other = next(i for i in range(system.state_dim) if i not in angles)
+    y = system.target_state.clone()
+    y[other] += 2 * math.pi
+    err = system.state_error(y, system.target_state)
+    assert err[other].item() == pytest.approx(2 * math.pi)

@@ -12,9 +12,12 @@ disagree.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Sequence
 
 import torch
+
+from sdec_trl.systems._math import wrap_angle
 
 __all__ = ["ControlSystem"]
 
@@ -91,6 +94,9 @@ class ControlSystem:
         observation_high (sequence of float, optional): its upper corner.
         target_state (sequence of float, optional): the equilibrium state to regulate to.
         target_action (sequence of float, optional): the action that holds ``target_state``.
+        angle_coordinates (sequence of int, optional): indices of the state coordinates that are
+            angles (defined modulo ``2 pi``); :meth:`state_error` wraps their differences to
+            ``[-pi, pi)``. ``None`` (the default) means no angle: the error is a plain difference.
         description (str, optional): a one-line human description.
 
     Examples:
@@ -134,6 +140,7 @@ class ControlSystem:
         observation_high: Sequence[float] | None = None,
         target_state: Sequence[float] | None = None,
         target_action: Sequence[float] | None = None,
+        angle_coordinates: Sequence[int] | None = None,
         description: str = "",
     ) -> None:
         if not isinstance(name, str) or not name:
@@ -191,6 +198,7 @@ class ControlSystem:
         self.target_action = _as_vector(target_action, "target_action", action_dim, allow_none=True)
         if (self.target_state is None) != (self.target_action is None):
             raise ValueError("target_state and target_action must be given together.")
+        self.angle_coordinates = self._check_angle_coordinates(angle_coordinates)
         self._bounds_cache: dict = {}
 
         self.obs_dim = self._validate()
@@ -255,6 +263,26 @@ class ControlSystem:
                 )
         return int(obs.shape[1])
 
+    def _check_angle_coordinates(self, value) -> tuple[int, ...] | None:
+        if value is None:
+            return None
+        expected = f"a sequence of unique integers in [0, {self.state_dim}) (state coordinates)"
+        if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+            raise ValueError(f"angle_coordinates must be {expected}, got {value!r}.")
+        try:
+            if any(isinstance(i, bool) for i in value):
+                raise TypeError
+            indices = tuple(operator.index(i) for i in value)
+        except TypeError as err:
+            raise ValueError(f"angle_coordinates must be {expected}, got {value!r}.") from err
+        if not all(0 <= i < self.state_dim for i in indices):
+            raise ValueError(f"angle_coordinates must be {expected}, got {value!r}.")
+        if len(set(indices)) != len(indices):
+            raise ValueError(
+                f"angle_coordinates must be {expected}; got the repeated indices {value!r}."
+            )
+        return indices
+
     @staticmethod
     def _check_tensor(value, what: str, shape: tuple, shape_doc: str) -> None:
         if not isinstance(value, Tensor):
@@ -294,6 +322,41 @@ class ControlSystem:
     def reward(self, state: Tensor, action: Tensor) -> Tensor:
         """Reward ``r(s, clip(a))`` on the pre-step state, shape ``[*B]``."""
         return self._reward(state, self.clip_action(action))
+
+    def state_error(self, state: Tensor, reference: Tensor) -> Tensor:
+        """The difference ``state - reference``, with the angle coordinates wrapped to ``[-pi, pi)``.
+
+        This is the error a linear feedback about an equilibrium (or about a nominal trajectory)
+        must see: an angle that grew by ``2 pi`` (the pendulum's unwrapped ``theta``) or that
+        crossed the wrapping point (the pendubot's) is the same configuration. Broadcasts over
+        leading dimensions and is differentiable (the wrap has slope 1 almost everywhere).
+
+        Args:
+            state (Tensor): states of shape ``[*B, state_dim]``.
+            reference (Tensor): reference states, broadcastable to ``state``.
+
+        Examples:
+            >>> import math, torch
+            >>> from sdec_trl import make_system
+            >>> pendulum = make_system("pendulum")  # angle_coordinates = (0,): theta
+            >>> x = torch.tensor([[2 * math.pi + 0.1, 0.5]], dtype=torch.float64)
+            >>> pendulum.state_error(x, pendulum.target_state).round(decimals=6).tolist()
+            [[0.1, 0.5]]
+        """
+        error = state - reference.to(state)
+        if not self.angle_coordinates:
+            return error
+        mask = self._angle_mask(error)
+        return torch.where(mask, wrap_angle(error), error)
+
+    def _angle_mask(self, like: Tensor) -> Tensor:
+        key = ("angles", like.device)
+        mask = self._bounds_cache.get(key)
+        if mask is None:
+            mask = torch.zeros(self.state_dim, dtype=torch.bool, device=like.device)
+            mask[list(self.angle_coordinates)] = True
+            self._bounds_cache[key] = mask
+        return mask
 
     def observe(self, state: Tensor) -> Tensor:
         """Observation ``obs(s)`` (angles as cos/sin), shape ``[*B, obs_dim]``."""

@@ -94,4 +94,5 @@ def make_cartpole(sigma: float = 0.0) -> ControlSystem:
         observation_high=[TRACK, 5.0, 1.0, 1.0, 10.0],
         target_state=[0.0, 0.0, math.pi, 0.0],
         target_action=[0.0],
+        angle_coordinates=[2],
     )

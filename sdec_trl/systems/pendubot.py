@@ -118,4 +118,5 @@ def make_pendubot(sigma: float = 0.0, terminate: bool = False) -> ControlSystem:
         observation_high=[1.0, 1.0, 1.0, 1.0, 5.0, 5.0],
         target_state=[math.pi / 2, 0.0, 0.0, 0.0],
         target_action=[0.0],
+        angle_coordinates=[0, 1],
     )

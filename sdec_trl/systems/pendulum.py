@@ -67,4 +67,5 @@ def make_pendulum(sigma: float = 0.0) -> ControlSystem:
         observation_high=[1.0, 1.0, MAX_SPEED],
         target_state=[0.0, 0.0],
         target_action=[0.0],
+        angle_coordinates=[0],
     )

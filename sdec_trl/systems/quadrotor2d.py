@@ -93,4 +93,5 @@ def make_quadrotor2d(sigma: float = 0.0, terminate: bool = False) -> ControlSyst
         observation_high=[2.0, 5.0, 3.0, 5.0, 1.0, 1.0, 10.0],
         target_state=[0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0],
         target_action=[HOVER_ACTION, HOVER_ACTION],
+        angle_coordinates=[4],
     )
