@@ -2,5 +2,13 @@
 
 from sdec_trl.envs.control_env import ControlEnv, make_env
 from sdec_trl.envs.gym import GYM_IDS, ControlSystemGymEnv, register_gym_envs
+from sdec_trl.envs.transforms import DiscountedResets
 
-__all__ = ["GYM_IDS", "ControlEnv", "ControlSystemGymEnv", "make_env", "register_gym_envs"]
+__all__ = [
+    "GYM_IDS",
+    "ControlEnv",
+    "ControlSystemGymEnv",
+    "DiscountedResets",
+    "make_env",
+    "register_gym_envs",
+]

@@ -1,14 +1,24 @@
-"""Networks: the spectral critic, the MLP baseline critic and the SAC actor."""
+"""Networks: the spectral critic, the MLP baseline critic, the SAC actor, the log-linear policy."""
 
 from sdec_trl.modules.actor import BoundedLogStd, make_actor, tanh_normal_parts, tanh_normal_rsample
 from sdec_trl.modules.critic import SpectralCritic
+from sdec_trl.modules.loglinear import (
+    GridCategorical,
+    LogLinearPolicy,
+    action_grid,
+    make_loglinear_actor,
+)
 from sdec_trl.modules.mlp_critic import MLPCritic
 
 __all__ = [
     "BoundedLogStd",
+    "GridCategorical",
+    "LogLinearPolicy",
     "MLPCritic",
     "SpectralCritic",
+    "action_grid",
     "make_actor",
+    "make_loglinear_actor",
     "tanh_normal_parts",
     "tanh_normal_rsample",
 ]

@@ -98,15 +98,15 @@ class SpectralCritic(nn.Module):
         return self.features.num_features
 
     def embed(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(psi_bar / g, c r)``: the features before the learnable gain, the scaled reward.
+        """``(psi_bar / (scale g), c r)``: the features before the fixed scale and the learnable
+        gain (both are applied to the head's weights, an ``m``-vector, rather than to the
+        ``[B, m]`` features), and the scaled reward.
 
         This part has no trainable parameter; :meth:`head_values` applies the heads.
         """
         psi, reward = self.features.embed(state, action)
         if self.normalize:
             psi = nn.functional.layer_norm(psi, (psi.shape[-1],))
-        if self.scale != 1.0:
-            psi = psi * self.scale
         reward = reward.to(psi.dtype)
         if self.reward_scale != 1.0:
             reward = reward * self.reward_scale
@@ -124,6 +124,8 @@ class SpectralCritic(nn.Module):
         bias = params.get(("head", "bias"))  # [N, 1]
         if self.normalize:
             weight = weight * params.get("gain")
+        if self.scale != 1.0:
+            weight = weight * self.scale
         flat = psi.reshape(-1, psi.shape[-1])
         q = torch.addmm(bias.transpose(0, 1), flat, weight.transpose(0, 1))  # [B, N]
         q = torch.addcmul(reward.reshape(-1, 1), q, q.new_tensor(self.discount))
@@ -133,6 +135,8 @@ class SpectralCritic(nn.Module):
         psi, reward = self.embed(state, action)
         if self.normalize:
             psi = psi * self.gain
+        if self.scale != 1.0:
+            psi = psi * self.scale
         return reward.unsqueeze(-1) + self.discount * self.head(psi)
 
     def ensemble_forward(

@@ -1,12 +1,20 @@
 """What the SAC pipeline and Algorithm 1 share: evaluation protocol, config, run folder, driver."""
 
-from sdec_trl.training.config import FEATURES, SACConfig, TrainConfig, config_from_dict, load_config
+from sdec_trl.training.config import (
+    FEATURES,
+    NPGConfig,
+    SACConfig,
+    TrainConfig,
+    config_from_dict,
+    load_config,
+)
 from sdec_trl.training.evaluation import (
     EVAL_EPISODES,
     EVAL_SEED,
     EvaluationResult,
     evaluate_policy,
 )
+from sdec_trl.training.npg import NPGTrainer, make_npg_components
 from sdec_trl.training.run import RunDirectory, append_evaluation_row, read_scalar
 from sdec_trl.training.sac import SACTrainer, make_sac_components
 from sdec_trl.training.trainer import Trainer, TrainingDivergedError
@@ -16,6 +24,8 @@ __all__ = [
     "EVAL_SEED",
     "FEATURES",
     "EvaluationResult",
+    "NPGConfig",
+    "NPGTrainer",
     "RunDirectory",
     "SACConfig",
     "SACTrainer",
@@ -26,6 +36,7 @@ __all__ = [
     "config_from_dict",
     "evaluate_policy",
     "load_config",
+    "make_npg_components",
     "make_sac_components",
     "read_scalar",
 ]

@@ -5,13 +5,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
-from sdec_trl.systems import SYSTEMS
-
-__all__ = ["FEATURES", "SACConfig", "TrainConfig", "config_from_dict", "load_config"]
+__all__ = [
+    "FEATURES",
+    "NPGConfig",
+    "SACConfig",
+    "TrainConfig",
+    "config_from_dict",
+    "load_config",
+    "register_config",
+]
 
 #: Critic / feature kinds: the two spectral truncations and the MLP baseline.
 FEATURES = ("rff", "nystrom", "mlp")
@@ -37,7 +43,7 @@ class TrainConfig:
 
     Attributes:
         system: a built-in system name (``pendulum``, ``pendubot``, ``cartpole``,
-            ``quadrotor2d``).
+            ``quadrotor2d``), or the ``name`` of a user's ControlSystem given to the trainer.
         sigma: the noise level (``std = sigma * dt`` on the system's noisy coordinates).
         seed: the seed of everything random in the run (torch, environments, features).
         total_steps: environment steps (frames) to train for, over all parallel envs.
@@ -71,8 +77,8 @@ class TrainConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        if self.system not in SYSTEMS:
-            raise ValueError(f"unknown system {self.system!r}; expected one of {sorted(SYSTEMS)}.")
+        if not isinstance(self.system, str) or not self.system:
+            raise ValueError(f"system must be a non-empty name, got {self.system!r}.")
         if (
             not isinstance(self.sigma, (int, float))
             or not math.isfinite(self.sigma)
@@ -153,6 +159,7 @@ class SACConfig(TrainConfig):
 
     algo: ClassVar[str] = "sac"
 
+    total_steps: int = 15_000
     features: str = "rff"
     num_features: int = 512
     num_landmarks: int | None = None
@@ -175,7 +182,6 @@ class SACConfig(TrainConfig):
     warmup_steps: int = 1_000
     steps_per_round: int = 25
     updates_per_step: float = 1.0
-    compile: bool = field(default=False)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -223,7 +229,84 @@ class SACConfig(TrainConfig):
             raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}.")
 
 
-_CONFIGS: dict[str, type[TrainConfig]] = {"sac": SACConfig}
+@dataclass
+class NPGConfig(TrainConfig):
+    """Algorithm 1 (SDEC as the paper states it): LSPE policy evaluation + natural policy gradient.
+
+    Every iteration collects fresh samples of the current log-linear policy with
+    ``num_envs`` parallel environments (after ``burn_in`` steps per environment), evaluates it
+    by ``lspe_iterations`` fixed-point iterations of least squares, and steps
+    ``theta += step_size * w``.
+
+    Attributes:
+        features: ``rff`` or ``nystrom``.
+        num_features, num_landmarks, bandwidth, kernel_alpha: the spectral features.
+        action_resolution: grid points per action dimension of the candidate actions.
+        step_size: the NPG step ``eta``.
+        lspe_iterations: ``T`` of Algorithm 1.
+        ridge: ridge of the least squares (on ``Phi^T Phi / n``).
+        samples_per_iteration: ``n``, transitions per evaluation (rounded up to whole steps of
+            all environments).
+        burn_in: steps per environment discarded before each iteration's samples.
+        occupancy: sample the discounted occupancy measure (reset with probability
+            ``1 - gamma`` after each step) instead of the within-episode distribution.
+        warm_start: start LSPE from the previous iteration's ``w`` (Algorithm 1: from 0).
+    """
+
+    algo: ClassVar[str] = "npg"
+
+    num_envs: int = 100
+    total_steps: int = 400_000
+    eval_every: int = 20_000
+    features: str = "rff"
+    num_features: int = 512
+    num_landmarks: int | None = None
+    bandwidth: float = 1.0
+    kernel_alpha: float = 0.0
+    action_resolution: int = 21
+    step_size: float = 0.05
+    lspe_iterations: int = 300
+    ridge: float = 1e-6
+    samples_per_iteration: int = 20_000
+    burn_in: int = 0
+    occupancy: bool = False
+    warm_start: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.features not in ("rff", "nystrom"):
+            raise ValueError(
+                f"unknown features {self.features!r} for Algorithm 1; expected 'rff' or 'nystrom'."
+            )
+        for name in ("num_features", "lspe_iterations", "samples_per_iteration"):
+            _positive_int(name, getattr(self, name))
+        if (
+            isinstance(self.action_resolution, bool)
+            or not isinstance(self.action_resolution, int)
+            or self.action_resolution < 2
+        ):
+            raise ValueError(
+                f"action_resolution must be an integer >= 2, got {self.action_resolution!r}."
+            )
+        if self.num_landmarks is not None:
+            _positive_int("num_landmarks", self.num_landmarks)
+            if self.num_landmarks < self.num_features:
+                raise ValueError(
+                    f"num_landmarks ({self.num_landmarks}) must be >= num_features ({self.num_features})."
+                )
+        for name in ("bandwidth", "step_size"):
+            _positive_float(name, getattr(self, name))
+        if not 0.0 <= self.kernel_alpha < 1.0:
+            raise ValueError(f"kernel_alpha must lie in [0, 1), got {self.kernel_alpha!r}.")
+        if not (
+            isinstance(self.ridge, (int, float)) and math.isfinite(self.ridge) and self.ridge >= 0
+        ):
+            raise ValueError(f"ridge must be a finite number >= 0, got {self.ridge!r}.")
+        if isinstance(self.burn_in, bool) or not isinstance(self.burn_in, int) or self.burn_in < 0:
+            raise ValueError(f"burn_in must be an integer >= 0, got {self.burn_in!r}.")
+
+
+_CONFIGS: dict[str, type[TrainConfig]] = {"sac": SACConfig, "npg": NPGConfig}
 
 
 def register_config(cls: type[TrainConfig]) -> type[TrainConfig]:

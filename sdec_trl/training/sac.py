@@ -8,7 +8,6 @@ the evaluation protocol, CSV logs, checkpoints and the progress bar.
 
 from __future__ import annotations
 
-import warnings
 from typing import Any
 
 import torch
@@ -21,9 +20,9 @@ from torchrl.objectives import SoftUpdate
 from sdec_trl.envs import ControlEnv
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
+from sdec_trl.training.components import make_features
 from sdec_trl.training.config import SACConfig
 from sdec_trl.training.trainer import Trainer
-from sdec_trl.transforms import NystromFeatures, RandomFourierFeatures
 
 __all__ = ["SACTrainer", "make_sac_components"]
 
@@ -37,27 +36,7 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         critic = MLPCritic(system.obs_dim, system.action_dim, hidden=config.critic_hidden)
         in_keys = ["observation", "action"]
     else:
-        if config.features == "rff":
-            features = RandomFourierFeatures(
-                system,
-                config.num_features,
-                bandwidth=config.bandwidth,
-                alpha=config.kernel_alpha,
-                seed=config.seed + 1,
-            )
-        else:
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                features = NystromFeatures(
-                    system,
-                    config.num_features,
-                    num_landmarks=config.num_landmarks or config.num_features,
-                    bandwidth=config.bandwidth,
-                    alpha=config.kernel_alpha,
-                    seed=config.seed + 1,
-                )
-            for w in caught:  # re-emit the floored-eigenvalue warning once, from here
-                warnings.warn(str(w.message), w.category, stacklevel=2)
+        features = make_features(config, system)
         critic = SpectralCritic(
             features,
             normalize=config.normalize,

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torchrl.record.loggers import CSVLogger
 
-from sdec_trl.systems import make_system
+from sdec_trl.systems import SYSTEMS, ControlSystem, make_system
 from sdec_trl.training.config import TrainConfig
 from sdec_trl.training.evaluation import EvaluationResult, evaluate_policy
 from sdec_trl.training.run import LOG_NAME, RunDirectory
@@ -40,6 +40,9 @@ class Trainer:
         resume (bool, optional): continue the run in ``run_dir`` from its checkpoint.
         overwrite (bool, optional): replace whatever ``run_dir`` holds.
         progress (bool, optional): show a tqdm progress bar. Defaults to True.
+        system (ControlSystem, optional): a user's system to train on instead of the built-in
+            ``config.system`` (whose name it must carry); it brings its own noise, so
+            ``config.sigma`` and ``config.terminate`` must keep their defaults.
     """
 
     config_class: type[TrainConfig] = TrainConfig
@@ -52,11 +55,30 @@ class Trainer:
         resume: bool = False,
         overwrite: bool = False,
         progress: bool = True,
+        system: ControlSystem | None = None,
     ) -> None:
         if not isinstance(config, self.config_class):
             raise ValueError(
                 f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config).__name__}."
             )
+        if system is None:
+            if config.system not in SYSTEMS:
+                raise ValueError(
+                    f"unknown system {config.system!r}; expected one of {sorted(SYSTEMS)}, or pass "
+                    "the ControlSystem itself (system=...)."
+                )
+        else:
+            if not isinstance(system, ControlSystem):
+                raise ValueError(f"system must be a ControlSystem, got {type(system).__name__}.")
+            if system.name != config.system:
+                raise ValueError(
+                    f"config.system ({config.system!r}) must be the given system's name ({system.name!r})."
+                )
+            if config.sigma != 0.0 or config.terminate:
+                raise ValueError(
+                    "a user's ControlSystem carries its own noise and termination: leave "
+                    "config.sigma = 0 and config.terminate = False."
+                )
         self.config = config
         self.run, checkpoint = RunDirectory.prepare(
             run_dir, config, resume=resume, overwrite=overwrite
@@ -66,11 +88,15 @@ class Trainer:
             torch.set_num_threads(config.threads)
         torch.manual_seed(config.seed)
         self.device = torch.device(config.device)
-        options = {"terminate": True} if config.terminate else {}
-        self.train_system = make_system(config.system, config.sigma, **options)
-        self.eval_system = make_system(config.system, config.sigma)
+        if system is None:
+            options = {"terminate": True} if config.terminate else {}
+            self.train_system = make_system(config.system, config.sigma, **options)
+            self.eval_system = make_system(config.system, config.sigma)
+        else:
+            self.train_system = self.eval_system = system
         self.frames = 0
         self.elapsed = 0.0
+        self.eval_seconds = 0.0
         self.last_eval_frames = -1
         self.evaluations: list[dict[str, float]] = []
         self.build()
@@ -106,6 +132,7 @@ class Trainer:
             "config": self.config.to_dict(),
             "frames": self.frames,
             "elapsed": self.elapsed,
+            "eval_seconds": self.eval_seconds,
             "last_eval_frames": self.last_eval_frames,
             "evaluations": list(self.evaluations),
             "torch_rng": torch.get_rng_state(),
@@ -116,6 +143,7 @@ class Trainer:
     def _restore(self, state: dict[str, Any]) -> None:
         self.frames = int(state["frames"])
         self.elapsed = float(state["elapsed"])
+        self.eval_seconds = float(state.get("eval_seconds", 0.0))
         self.last_eval_frames = int(state["last_eval_frames"])
         self.evaluations = list(state["evaluations"])
         self.load_algo_state_dict(state["algo"])
@@ -136,7 +164,9 @@ class Trainer:
         )
 
     def _evaluate_and_log(self) -> EvaluationResult:
+        t0 = time.perf_counter()
         result = self.evaluate()
+        self.eval_seconds += time.perf_counter() - t0
         self.last_eval_frames = self.frames
         record = {
             "frames": self.frames,
@@ -215,6 +245,7 @@ class Trainer:
             "run_dir": str(self.run.path),
             "frames": self.frames,
             "elapsed_s": self.elapsed,
+            "eval_s": self.eval_seconds,
             "final_return_mean": last.get("mean", math.nan),
             "final_return_std": last.get("std", math.nan),
             "evaluations": list(self.evaluations),

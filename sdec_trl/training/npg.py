@@ -1,0 +1,141 @@
+"""Algorithm 1 (SDEC): least-squares policy evaluation + natural policy gradient, with TorchRL.
+
+Each iteration ``k``: the TorchRL ``Collector`` runs the log-linear policy ``pi_k`` on many
+parallel environments (its samples follow ``pi_k``'s state distribution; optionally the
+discounted occupancy measure), ``a' ~ pi_k(s')`` is drawn for every next state, the features
+``phi(s, a)`` and ``phi(s', a')`` are computed, :class:`~sdec_trl.losses.LSPELoss` evaluates
+``pi_k`` and :class:`~sdec_trl.losses.NaturalPolicyGradient` steps ``theta``. The shared
+:class:`~sdec_trl.training.trainer.Trainer` adds evaluation, logs, checkpoints and resuming.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from sdec_trl.envs import ControlEnv, DiscountedResets
+from sdec_trl.losses import LSPELoss, NaturalPolicyGradient
+from sdec_trl.modules import action_grid, make_loglinear_actor
+from sdec_trl.training.components import make_features
+from sdec_trl.training.config import NPGConfig
+from sdec_trl.training.trainer import Trainer
+
+__all__ = ["NPGTrainer", "make_npg_components"]
+
+
+def make_npg_components(config: NPGConfig, system) -> dict[str, Any]:
+    """The features, log-linear actor, LSPE and NPG modules of an Algorithm 1 run."""
+    features = make_features(config, system)
+    actor = make_loglinear_actor(features, action_grid(system, config.action_resolution))
+    lspe = LSPELoss(
+        features.out_features,
+        gamma=system.gamma,
+        ridge=config.ridge,
+        num_iterations=config.lspe_iterations,
+        warn_ill_conditioned=False,  # logged as lspe/condition_number instead
+    )
+    npg = NaturalPolicyGradient(actor, lspe, step_size=config.step_size)
+    return {"features": features, "actor": actor, "lspe": lspe, "npg": npg}
+
+
+class NPGTrainer(Trainer):
+    """Trains the log-linear policy of Algorithm 1.
+
+    Examples:
+        >>> import tempfile
+        >>> from sdec_trl.training import NPGConfig, NPGTrainer
+        >>> config = NPGConfig(system="pendulum", num_envs=20, samples_per_iteration=400,
+        ...                    total_steps=800, eval_every=800, eval_episodes=4,
+        ...                    num_features=32, action_resolution=5, threads=1)
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     summary = NPGTrainer(config, tmp, progress=False).train()
+        >>> summary["frames"]
+        800
+    """
+
+    config_class = NPGConfig
+
+    def build(self) -> None:
+        cfg, system, device = self.config, self.train_system, self.device
+        if device.type != "cpu":
+            raise ValueError("the Algorithm 1 pipeline runs on the CPU (device='cpu').")
+        base = ControlEnv(system, num_envs=cfg.num_envs, seed=cfg.seed)
+        self.base_env = base
+        self.resets = DiscountedResets(system.gamma, seed=cfg.seed + 2) if cfg.occupancy else None
+        env = TransformedEnv(base, self.resets) if self.resets is not None else base
+        parts = make_npg_components(cfg, system)
+        self.features, self.actor = parts["features"], parts["actor"]
+        self.lspe, self.npg = parts["lspe"], parts["npg"]
+        steps = -(-cfg.samples_per_iteration // cfg.num_envs)
+        self.steps_per_iteration = steps
+        self.collector = Collector(
+            env,
+            self.actor,
+            frames_per_batch=cfg.num_envs * (cfg.burn_in + steps),
+            total_frames=-1,
+            exploration_type=ExplorationType.RANDOM,
+            auto_register_policy_transforms=False,
+        )
+        self._batches = iter(self.collector)
+        self.iteration = 0
+
+    def policy(self):
+        return self.actor
+
+    @torch.no_grad()
+    def samples(self):
+        """One batch of fresh samples of ``pi_k`` with ``phi(s, a)``, ``a' ~ pi_k(s')``, ``phi(s', a')``."""
+        batch = next(self._batches)
+        self.frames += batch.numel()
+        data = batch[:, self.config.burn_in :].reshape(-1)
+        data.set("features", self.features.phi(data.get("state"), data.get("action")))
+        nxt = data.get("next")
+        with set_exploration_type(ExplorationType.RANDOM):
+            next_action = self.actor(nxt.select("state").clone())["action"]
+        nxt.set("action", next_action)
+        nxt.set("features", self.features.phi(nxt.get("state"), next_action))
+        return data
+
+    def train_round(self) -> dict[str, float]:
+        data = self.samples()
+        initial = self.lspe.weight.detach().clone() if self.config.warm_start else None
+        solution = self.lspe.solve(data, initial=initial)
+        self.npg.apply_step(solution.weight)
+        self.iteration += 1
+        metrics = solution.as_dict()
+        metrics["npg/iteration"] = float(self.iteration)
+        metrics["npg/theta_norm"] = float(self.npg.policy.theta.norm())
+        metrics["train/reward_mean"] = float(data.get(("next", "reward")).mean())
+        return metrics
+
+    def algo_state_dict(self) -> dict[str, Any]:
+        return {
+            "actor": self.actor.state_dict(),
+            "lspe": self.lspe.state_dict(),
+            "collector": {
+                k: v for k, v in self.collector.state_dict().items() if k in ("frames", "iter")
+            },
+            "carrier": self.collector._carrier.clone(),
+            "env_rng": self.base_env.rng.get_state(),
+            "resets_rng": None if self.resets is None else self.resets.generator.get_state(),
+            "iteration": self.iteration,
+        }
+
+    def load_algo_state_dict(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.lspe.load_state_dict(state["lspe"])
+        self.collector._frames = state["collector"]["frames"]
+        self.collector._iter = state["collector"]["iter"]
+        self.collector._carrier.update(state["carrier"], inplace=True)
+        self.base_env.rng.set_state(state["env_rng"])
+        if self.resets is not None:
+            self.resets.generator.set_state(state["resets_rng"])
+        self.iteration = int(state["iteration"])
+
+    def close(self) -> None:
+        if not self.collector.closed:
+            self.collector.shutdown()
