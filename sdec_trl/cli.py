@@ -31,13 +31,12 @@ __all__ = ["build_parser", "main"]
 # flags with a name of their own (the rest are --field-name of the config dataclass)
 _ALIASES = {"total_steps": "--steps", "warmup_steps": "--warmup", "updates_per_step": "--utd"}
 _OPTIONAL_INT = {"num_landmarks", "threads"}
-_CLI_ONLY_DEFAULTS = {"total_steps": 15_000}
 
 
 def _algorithms() -> dict:
-    from sdec_trl.training import SACConfig, SACTrainer
+    from sdec_trl.training import NPGConfig, NPGTrainer, SACConfig, SACTrainer
 
-    return {"sac": (SACConfig, SACTrainer)}
+    return {"sac": (SACConfig, SACTrainer), "npg": (NPGConfig, NPGTrainer)}
 
 
 def _add_config_arguments(parser: argparse.ArgumentParser, config_classes) -> None:
@@ -59,11 +58,20 @@ def _add_config_arguments(parser: argparse.ArgumentParser, config_classes) -> No
                 kwargs["type"] = int
             else:
                 kwargs["type"] = type(default)
-            shown = _CLI_ONLY_DEFAULTS.get(f.name, default)
-            kwargs["help"] = f"default: {shown}"
+            kwargs["help"] = "default: " + _defaults_help(f.name, config_classes)
             if f.name == "system":
                 kwargs["choices"] = sorted(SYSTEMS)
             parser.add_argument(flag, **kwargs)
+
+
+def _defaults_help(name: str, config_classes) -> str:
+    shown = []
+    for cls in config_classes:
+        for f in dataclasses.fields(cls):
+            if f.name == name and f.default is not dataclasses.MISSING:
+                shown.append(f"{f.default} ({cls.algo})")
+    values = {s.split(" (")[0] for s in shown}
+    return shown[0].split(" (")[0] if len(values) == 1 else ", ".join(shown)
 
 
 # ---------------------------------------------------------------------------- train
@@ -72,8 +80,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     config_cls, trainer_cls = algorithms[args.algo]
     names = {f.name for f in dataclasses.fields(config_cls)}
     given = {k: v for k, v in vars(args).items() if k in names}
-    for name, value in _CLI_ONLY_DEFAULTS.items():
-        given.setdefault(name, value)
     other = sorted(
         k for k in vars(args) if k not in names and k in _all_config_fields() and k != "algo"
     )
@@ -149,6 +155,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def _load_policy(run_dir, checkpoint=None):
     from sdec_trl.training import RunDirectory, load_config
+    from sdec_trl.training.npg import make_npg_components
     from sdec_trl.training.sac import make_sac_components
 
     run = RunDirectory(run_dir)
@@ -165,9 +172,12 @@ def _load_policy(run_dir, checkpoint=None):
     if config.algo == "sac":
         parts = make_sac_components(config, system)
         parts["loss"].load_state_dict(state["algo"]["loss"])
-        policy = parts["actor"]
-    else:  # pragma: no cover - other algorithms register their own loader
+    elif config.algo == "npg":
+        parts = make_npg_components(config, system)
+        parts["actor"].load_state_dict(state["algo"]["actor"])
+    else:
         raise ValueError(f"cannot evaluate runs of algorithm {config.algo!r}.")
+    policy = parts["actor"]
     return policy, config, state["frames"]
 
 

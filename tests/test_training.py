@@ -132,8 +132,10 @@ def test_config_validation():
         ValueError, match=r"unknown features 'kernel'; expected one of \['rff', 'nystrom', 'mlp'\]"
     ):
         SACConfig(features="kernel")
-    with pytest.raises(ValueError, match="unknown system 'acrobot'"):
-        SACConfig(system="acrobot")
+    with pytest.raises(
+        ValueError, match=r"unknown system 'acrobot'.*pass the ControlSystem itself"
+    ):
+        SACTrainer(SACConfig(system="acrobot"), "/nonexistent/never-created", progress=False)
     with pytest.raises(ValueError, match=r"num_landmarks \(16\) must be >= num_features \(32\)"):
         SACConfig(features="nystrom", num_features=32, num_landmarks=16)
     with pytest.raises(ValueError, match=r"kernel_alpha must lie in \[0, 1\)"):
