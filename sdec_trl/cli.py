@@ -80,6 +80,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     config_cls, trainer_cls = algorithms[args.algo]
     names = {f.name for f in dataclasses.fields(config_cls)}
     given = {k: v for k, v in vars(args).items() if k in names}
+    if args.critic == "mlp":
+        if given.get("features", "mlp") != "mlp":
+            raise ValueError(f"--critic mlp contradicts --features {given['features']}.")
+        given["features"] = "mlp"
+    elif args.critic == "spectral" and given.get("features") == "mlp":
+        raise ValueError("--critic spectral contradicts --features mlp.")
     other = sorted(
         k for k in vars(args) if k not in names and k in _all_config_fields() and k != "algo"
     )
@@ -114,6 +120,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     if (args.run_dir is None) == (args.controller is None):
         raise ValueError("give either RUN_DIR (a trained policy) or --controller NAME.")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}.")
+        torch.set_num_threads(args.threads)
     if args.run_dir is not None:
         policy, config, frames = _load_policy(args.run_dir, args.checkpoint)
         sigma = config.sigma if args.sigma is None else args.sigma
@@ -162,6 +172,11 @@ def _load_policy(run_dir, checkpoint=None):
     if not run.config_path.exists():
         raise ValueError(f"{run_dir} is not a run folder (no config.json).")
     config = load_config(run.config_path)
+    if config.system not in SYSTEMS:
+        raise ValueError(
+            f"{run_dir} was trained on a user's system {config.system!r}: evaluate it from Python "
+            "with sdec_trl.training.evaluate_policy on that ControlSystem."
+        )
     state = run.load_checkpoint(checkpoint)
     if state["config"].to_dict() != config.to_dict() and state["config"].differences(config):
         raise ValueError(
@@ -256,6 +271,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--critic",
+        choices=["spectral", "mlp"],
+        default=None,
+        help="'mlp' is the SAC baseline (same as --features mlp); 'spectral' keeps --features",
+    )
     _add_config_arguments(p, [cls for cls, _ in _algorithms().values()])
     p.set_defaults(func=_cmd_train)
 
@@ -268,6 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: fixed)")
     p.add_argument("--out", default=None, help="CSV file to append the result to")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("plot", help="learning curves of runs to a PNG")

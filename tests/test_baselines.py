@@ -660,7 +660,7 @@ def test_lqr_with_degenerate_reward_needs_weights():
 @pytest.mark.parametrize("name", ["pendulum", "pendubot", "quadrotor2d"])
 def test_mpc_beats_open_loop_under_noise(name):
     """Re-planning corrects what the noise does to a replayed plan (on the cart-pole, whose
-    noise is small next to its swing-up, both score alike: benchmarks/baselines_output.txt)."""
+    noise is small next to its swing-up, both score alike: benchmarks/RESULTS.md)."""
     system = make_system(name, sigma=1.0)
     mpc = evaluate_policy(make_controller("ilqr-mpc", system), system, num_episodes=10)
     open_loop = evaluate_policy(make_controller("ilqr", system), system, num_episodes=10)

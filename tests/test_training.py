@@ -30,6 +30,7 @@ def tiny(**over):
         critic_hidden=(32, 32),
         batch_size=32,
         threads=1,
+        compile=False,
     )
     kw.update(over)
     return SACConfig(**kw)
@@ -46,6 +47,7 @@ def test_short_training_beats_a_random_policy_by_a_wide_margin(tmp_path):
         num_features=256,
         seed=0,
         threads=1,
+        compile=False,
     )
     trainer = SACTrainer(config, tmp_path / "run", progress=False)
     summary = trainer.train()
@@ -184,6 +186,7 @@ def test_cli_train_eval_plot_end_to_end(tmp_path, capsys):
         "--no-progress",
         "--threads",
         "1",
+        "--no-compile",
     ]
     args = ["train", "--steps", "400", *common]
     assert main(args) == 0

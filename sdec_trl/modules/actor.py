@@ -1,4 +1,4 @@
-"""The tanh-Gaussian actor of SAC (the authors' settings: MLP 2x256 ELU, log-std in [-5, 2])."""
+"""The tanh-Gaussian actor of SAC (MLP 2x256, log-std in [-5, 2], as in the authors' code; ReLU)."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def make_actor(
     system: ControlSystem,
     *,
     hidden: Sequence[int] = (256, 256),
-    activation: str = "elu",
+    activation: str = "relu",
     log_std_bounds: tuple[float, float] = (-5.0, 2.0),
     observation_key="observation",
     action_key="action",
@@ -62,7 +62,8 @@ def make_actor(
     Args:
         system (ControlSystem): gives the observation width and the action box.
         hidden (sequence of int, optional): hidden widths. Defaults to ``(256, 256)``.
-        activation (str, optional): ``"elu"``, ``"relu"``, ``"tanh"`` or ``"silu"``.
+        activation (str, optional): ``"relu"`` (default), ``"elu"`` (the authors' choice, slower
+            on CPU), ``"tanh"`` or ``"silu"``.
         log_std_bounds (tuple, optional): bounds of the log standard deviation.
         observation_key, action_key (NestedKey, optional): input and output keys.
         device (optional): where the parameters live.

@@ -128,11 +128,14 @@ class TrainConfig:
 class SACConfig(TrainConfig):
     """SDEC-SAC (the paper's practical SDEC) and its MLP-critic baseline.
 
-    Defaults follow the authors' settings where they serve (actor 2x256 ELU, log-std in [-5, 2],
+    Defaults follow the authors' settings where they serve (actor MLP 2x256, log-std in [-5, 2],
     Adam 3e-4, initial temperature 0.1 learned with target entropy ``-action_dim``, Polyak
     ``tau = 0.005``, two critic heads, bandwidth 1, the features normalised by a LayerNorm with
-    a learnable gain and scaled by 10) and differ where this library's measurements say so
-    (batch 256 rather than 1024, a 1000-step warm-up; see benchmarks/RESULTS.md).
+    a learnable gain and scaled by 10: without it the linear head plateaus about 8 points lower
+    on the pendulum) and differ where this library's measurements say so: ReLU rather than ELU
+    in the actor (torch's CPU ELU goes through ``expm1`` and costs 0.3 ms of a 3.5 ms update,
+    with the same learning curves), batch 256 rather than 1024, a 1000-step warm-up, a target
+    update every step, and the loss compiled with ``torch.compile`` (see benchmarks/RESULTS.md).
 
     Attributes:
         features: ``rff`` (random Fourier), ``nystrom`` or ``mlp`` (the SAC baseline critic).
@@ -155,6 +158,9 @@ class SACConfig(TrainConfig):
             whole collection rounds of ``num_envs * steps_per_round`` frames).
         steps_per_round: env steps per env between two rounds of updates.
         updates_per_step: gradient updates per collected frame (the update-to-data ratio).
+        compile: compile the loss (forward and backward) with ``torch.compile``: about 1.7 times
+            the updates per second, for a one-off compilation of 5 to 15 s (cached across runs);
+            falls back to eager execution, with a warning, where compilation fails.
     """
 
     algo: ClassVar[str] = "sac"
@@ -170,7 +176,7 @@ class SACConfig(TrainConfig):
     num_critics: int = 2
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
-    actor_activation: str = "elu"
+    actor_activation: str = "relu"
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     alpha_lr: float = 3e-4
@@ -182,6 +188,7 @@ class SACConfig(TrainConfig):
     warmup_steps: int = 1_000
     steps_per_round: int = 25
     updates_per_step: float = 1.0
+    compile: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()

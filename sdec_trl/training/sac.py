@@ -8,6 +8,7 @@ the evaluation protocol, CSV logs, checkpoints and the progress bar.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import torch
@@ -69,7 +70,7 @@ class SACTrainer(Trainer):
         >>> from sdec_trl.training import SACConfig, SACTrainer
         >>> config = SACConfig(system="pendulum", total_steps=400, warmup_steps=200, num_envs=4,
         ...                    eval_every=400, eval_episodes=4, num_features=64, batch_size=32,
-        ...                    actor_hidden=(32, 32), threads=1)
+        ...                    actor_hidden=(32, 32), threads=1, compile=False)
         >>> with tempfile.TemporaryDirectory() as tmp:
         ...     summary = SACTrainer(config, tmp, progress=False).train()
         >>> summary["frames"]
@@ -115,12 +116,37 @@ class SACTrainer(Trainer):
         self._batches = iter(self.collector)
         self.num_updates = 0
         self._update_credit = 0.0
+        self._compiled = torch.compile(self._loss_terms) if cfg.compile else None
 
     def policy(self):
         return self.actor
 
-    def _update(self, batch) -> dict[str, torch.Tensor]:
+    def _loss_terms(self, batch) -> dict[str, torch.Tensor]:
         out = self.loss(batch)
+        return {k: out[k] for k in _TERMS}
+
+    def _compute_losses(self, batch) -> dict[str, torch.Tensor]:
+        if self._compiled is None:
+            return self._loss_terms(batch)
+        try:
+            with warnings.catch_warnings():
+                # tensordict's deprecation notice about a dynamo setting, raised when compiling
+                warnings.filterwarnings(
+                    "ignore", message=".*inline_inbuilt_nn_modules", category=FutureWarning
+                )
+                return self._compiled(batch)
+        except Exception as err:  # no C++ compiler, an unsupported platform, ...
+            warnings.warn(
+                f"torch.compile of the SAC loss failed ({type(err).__name__}: {err}); "
+                "continuing without compilation (compile=False).",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self._compiled = None
+            return self._loss_terms(batch)
+
+    def _update(self, batch) -> dict[str, torch.Tensor]:
+        out = self._compute_losses(batch)
         losses = {k: out[k] for k in ("loss_actor", "loss_qvalue", "loss_alpha")}
         self.check_finite(losses, f"update {self.num_updates + 1}", self.frames, self.run)
         self.optimizer.zero_grad(set_to_none=True)
@@ -149,7 +175,7 @@ class SACTrainer(Trainer):
         totals: dict[str, torch.Tensor] = {}
         for i in range(n):
             out = self._update(samples[i])
-            for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
+            for key in _TERMS:
                 totals[key] = totals.get(key, 0.0) + out[key].detach()
         self.collector.update_policy_weights_()
         metrics = {f"train/{k}": float(v) / n for k, v in totals.items()}
@@ -189,6 +215,9 @@ class SACTrainer(Trainer):
     def close(self) -> None:
         if not self.collector.closed:
             self.collector.shutdown()
+
+
+_TERMS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 
 
 def _trainable(params) -> list[torch.nn.Parameter]:
