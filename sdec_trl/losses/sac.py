@@ -150,6 +150,16 @@ class SpectralSACLoss(SACLoss):
         )
 
     # ------------------------------------------------------------------ the losses
+    @property
+    def batch_keys(self) -> list:
+        """The keys :meth:`forward` reads (select them before a compiled call: fewer guards)."""
+        keys = self.tensor_keys
+        in_key, action_key = self.qvalue_network.in_keys
+        obs_key = self.actor_network.in_keys[0]
+        out = [obs_key, ("next", obs_key), in_key, ("next", in_key), action_key]
+        out += [("next", keys.reward), ("next", keys.terminated)]
+        return list(dict.fromkeys(out))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
         if tensordict.ndim != 1:

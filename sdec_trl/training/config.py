@@ -23,9 +23,28 @@ __all__ = [
 FEATURES = ("rff", "nystrom", "mlp")
 
 
+def _int_at_least(name: str, value, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
+
+
 def _positive_int(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
+    _int_at_least(name, value, 1)
+
+
+def _check_features(config) -> None:
+    """The spectral-feature settings SAC and Algorithm 1 share."""
+    _positive_int("num_features", config.num_features)
+    if config.num_landmarks is not None:
+        _positive_int("num_landmarks", config.num_landmarks)
+        if config.num_landmarks < config.num_features:
+            raise ValueError(
+                f"num_landmarks ({config.num_landmarks}) must be >= num_features "
+                f"({config.num_features})."
+            )
+    _positive_float("bandwidth", config.bandwidth)
+    if not 0.0 <= config.kernel_alpha < 1.0:
+        raise ValueError(f"kernel_alpha must lie in [0, 1), got {config.kernel_alpha!r}.")
 
 
 def _positive_float(name: str, value) -> None:
@@ -85,18 +104,10 @@ class TrainConfig:
             or self.sigma < 0
         ):
             raise ValueError(f"sigma must be a finite number >= 0, got {self.sigma!r}.")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}.")
+        _int_at_least("seed", self.seed, 0)
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes"):
             _positive_int(name, getattr(self, name))
-        if (
-            isinstance(self.checkpoint_every, bool)
-            or not isinstance(self.checkpoint_every, int)
-            or self.checkpoint_every < 0
-        ):
-            raise ValueError(
-                f"checkpoint_every must be an integer >= 0, got {self.checkpoint_every!r}."
-            )
+        _int_at_least("checkpoint_every", self.checkpoint_every, 0)
         _positive_float("reward_scale", self.reward_scale)
         if self.threads is not None:
             _positive_int("threads", self.threads)
@@ -198,8 +209,8 @@ class SACConfig(TrainConfig):
             )
         self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
         self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
+        _check_features(self)
         for name in (
-            "num_features",
             "num_critics",
             "target_update_every",
             "batch_size",
@@ -207,15 +218,7 @@ class SACConfig(TrainConfig):
             "steps_per_round",
         ):
             _positive_int(name, getattr(self, name))
-        if self.num_landmarks is not None:
-            _positive_int("num_landmarks", self.num_landmarks)
-            if self.num_landmarks < self.num_features:
-                raise ValueError(
-                    f"num_landmarks ({self.num_landmarks}) must be >= num_features "
-                    f"({self.num_features})."
-                )
         for name in (
-            "bandwidth",
             "feature_scale",
             "actor_lr",
             "critic_lr",
@@ -224,16 +227,9 @@ class SACConfig(TrainConfig):
             "updates_per_step",
         ):
             _positive_float(name, getattr(self, name))
-        if not 0.0 <= self.kernel_alpha < 1.0:
-            raise ValueError(f"kernel_alpha must lie in [0, 1), got {self.kernel_alpha!r}.")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must lie in (0, 1], got {self.tau!r}.")
-        if (
-            isinstance(self.warmup_steps, bool)
-            or not isinstance(self.warmup_steps, int)
-            or self.warmup_steps < 0
-        ):
-            raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}.")
+        _int_at_least("warmup_steps", self.warmup_steps, 0)
 
 
 @dataclass
@@ -285,32 +281,16 @@ class NPGConfig(TrainConfig):
             raise ValueError(
                 f"unknown features {self.features!r} for Algorithm 1; expected 'rff' or 'nystrom'."
             )
-        for name in ("num_features", "lspe_iterations", "samples_per_iteration"):
+        _check_features(self)
+        for name in ("lspe_iterations", "samples_per_iteration"):
             _positive_int(name, getattr(self, name))
-        if (
-            isinstance(self.action_resolution, bool)
-            or not isinstance(self.action_resolution, int)
-            or self.action_resolution < 2
-        ):
-            raise ValueError(
-                f"action_resolution must be an integer >= 2, got {self.action_resolution!r}."
-            )
-        if self.num_landmarks is not None:
-            _positive_int("num_landmarks", self.num_landmarks)
-            if self.num_landmarks < self.num_features:
-                raise ValueError(
-                    f"num_landmarks ({self.num_landmarks}) must be >= num_features ({self.num_features})."
-                )
-        for name in ("bandwidth", "step_size"):
-            _positive_float(name, getattr(self, name))
-        if not 0.0 <= self.kernel_alpha < 1.0:
-            raise ValueError(f"kernel_alpha must lie in [0, 1), got {self.kernel_alpha!r}.")
+        _int_at_least("action_resolution", self.action_resolution, 2)
+        _int_at_least("burn_in", self.burn_in, 0)
+        _positive_float("step_size", self.step_size)
         if not (
             isinstance(self.ridge, (int, float)) and math.isfinite(self.ridge) and self.ridge >= 0
         ):
             raise ValueError(f"ridge must be a finite number >= 0, got {self.ridge!r}.")
-        if isinstance(self.burn_in, bool) or not isinstance(self.burn_in, int) or self.burn_in < 0:
-            raise ValueError(f"burn_in must be an integer >= 0, got {self.burn_in!r}.")
 
 
 _CONFIGS: dict[str, type[TrainConfig]] = {"sac": SACConfig, "npg": NPGConfig}

@@ -145,17 +145,16 @@ class SACTrainer(Trainer):
             self._compiled = None
             return self._loss_terms(batch)
 
-    def _update(self, batch) -> dict[str, torch.Tensor]:
+    def _update(self, batch) -> torch.Tensor:
+        """One gradient step; returns the detached ``_TERMS`` (checked once per round)."""
         out = self._compute_losses(batch)
-        losses = {k: out[k] for k in ("loss_actor", "loss_qvalue", "loss_alpha")}
-        self.check_finite(losses, f"update {self.num_updates + 1}", self.frames, self.run)
         self.optimizer.zero_grad(set_to_none=True)
-        sum(losses.values()).backward()
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
         self.optimizer.step()
         self.num_updates += 1
         if self.num_updates % self.config.target_update_every == 0:
             self.target_updater.step()
-        return out
+        return torch.stack([out[k].detach() for k in _TERMS])
 
     def train_round(self) -> dict[str, float]:
         cfg = self.config
@@ -171,14 +170,23 @@ class SACTrainer(Trainer):
         if n == 0:
             return {}
         # one draw of n minibatches (i.i.d. with replacement, as n separate draws would be)
-        samples = self.replay_buffer.sample(n * cfg.batch_size).reshape(n, cfg.batch_size)
-        totals: dict[str, torch.Tensor] = {}
-        for i in range(n):
-            out = self._update(samples[i])
-            for key in _TERMS:
-                totals[key] = totals.get(key, 0.0) + out[key].detach()
+        samples = self.replay_buffer.sample(n * cfg.batch_size).select(*self.loss.batch_keys)
+        samples = samples.reshape(n, cfg.batch_size)
+        first = self.num_updates
+        terms = torch.stack([self._update(samples[i]) for i in range(n)])  # [n, len(_TERMS)]
+        # one synchronisation per round: a non-finite loss stops training before the next
+        # checkpoint, so the last good one is kept
+        finite = torch.isfinite(terms[:, :3]).all(1)
+        if not bool(finite.all()):
+            bad = int((~finite).nonzero()[0, 0])
+            self.check_finite(
+                dict(zip(_TERMS[:3], terms[bad, :3])),
+                f"update {first + bad + 1}",
+                self.frames,
+                self.run,
+            )
         self.collector.update_policy_weights_()
-        metrics = {f"train/{k}": float(v) / n for k, v in totals.items()}
+        metrics = {f"train/{k}": float(v) for k, v in zip(_TERMS, terms.mean(0))}
         metrics["train/updates"] = float(self.num_updates)
         return metrics
 

@@ -99,14 +99,12 @@ class NystromFeatures(SpectralFeatures):
             num_features,
             bandwidth=bandwidth,
             alpha=alpha,
+            seed=seed,
             in_keys=in_keys,
             out_keys=out_keys,
             append_reward=append_reward,
         )
-        if seed is None:
-            seed = int(torch.randint(2**62, ()).item())
-        self.seed = int(seed)
-        gen = torch.Generator().manual_seed(self.seed)
+        gen = self._generator()
         x = self._landmarks(num_landmarks, landmarks, landmark_distribution, box, gen)
         n = x.shape[0]
         if num_features > n:

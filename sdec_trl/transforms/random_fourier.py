@@ -77,14 +77,12 @@ class RandomFourierFeatures(SpectralFeatures):
             num_features,
             bandwidth=bandwidth,
             alpha=alpha,
+            seed=seed,
             in_keys=in_keys,
             out_keys=out_keys,
             append_reward=append_reward,
         )
-        if seed is None:
-            seed = int(torch.randint(2**62, ()).item())
-        self.seed = int(seed)
-        gen = torch.Generator().manual_seed(self.seed)
+        gen = self._generator()
         omega = torch.randn(self.obs_dim, num_features, generator=gen, dtype=torch.float64)
         phase = torch.rand(num_features, generator=gen, dtype=torch.float64) * (2 * math.pi)
         self.register_buffer("omega", (omega / self.bandwidth).to(dtype))

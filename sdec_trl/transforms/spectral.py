@@ -41,6 +41,8 @@ class SpectralFeatures(Transform):
         num_features (int): the number ``m`` of features ``psi``.
         bandwidth (float): the kernel bandwidth (the ``sigma`` of the lemmas).
         alpha (float): the factorisation scale, in ``[0, 1)``.
+        seed (int, optional): seed of the random draws; from the global torch generator if
+            ``None``.
         in_keys (list of NestedKey, optional): the state and action keys. Defaults to
             ``["state", "action"]``.
         out_keys (list of NestedKey, optional): the output key. Defaults to ``["features"]``.
@@ -55,6 +57,7 @@ class SpectralFeatures(Transform):
         *,
         bandwidth: float,
         alpha: float,
+        seed: int | None = None,
         in_keys=None,
         out_keys=None,
         append_reward: bool = True,
@@ -78,6 +81,13 @@ class SpectralFeatures(Transform):
         self.bandwidth = check_bandwidth(bandwidth)
         self.append_reward = bool(append_reward)
         self.obs_dim = system.obs_dim
+        if seed is None:  # reproducible under torch.manual_seed
+            seed = int(torch.randint(2**62, ()).item())
+        self.seed = int(seed)
+
+    def _generator(self) -> torch.Generator:
+        """A fresh CPU generator seeded with ``seed``: the source of every random draw."""
+        return torch.Generator().manual_seed(self.seed)
 
     # ------------------------------------------------------------------ maths
     @property
