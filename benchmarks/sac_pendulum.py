@@ -9,6 +9,7 @@ mean wall-clock time to it, training plus evaluations, from the trainer's start)
 return, and the update throughput.
 
     python benchmarks/sac_pendulum.py [--steps 30000] [--seeds 0 1 2] [--threads 2]
+        [--sigmas 0 1] [--kinds rff nystrom mlp] [--set FIELD=VALUE ...]
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def run(kind: str, sigma: float, seed: int, args, root: Path) -> dict:
         eval_every=args.eval_every,
         seed=seed,
         threads=args.threads,
+        **args.overrides,
     )
     t0 = time.perf_counter()
     trainer = SACTrainer(config, root / f"{kind}_{sigma}_{seed}", progress=False)
@@ -62,11 +64,20 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=-160.0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json", default=None, help="also write all results to this file")
+    parser.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override SACConfig fields, e.g. --set actor_lr=1e-4 num_features=1024",
+    )
     args = parser.parse_args()
+    args.overrides = {k: _parse_value(v) for k, v in (_split(item) for item in args.set)}
     torch.set_num_threads(args.threads)
     print(
         f"# pendulum SDEC-SAC, {args.steps} env steps, eval every {args.eval_every}, seeds "
         f"{args.seeds}, {args.threads} thread(s), torch {torch.__version__}"
+        + (f", overrides {args.overrides}" if args.overrides else "")
     )
     results = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -77,6 +88,20 @@ def main() -> None:
                 report(kind, sigma, runs, args.threshold)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
+
+
+def _split(item: str) -> tuple[str, str]:
+    key, sep, value = item.partition("=")
+    if not sep or key not in SACConfig.__dataclass_fields__:
+        raise SystemExit(f"--set expects FIELD=VALUE with a SACConfig field, got {item!r}")
+    return key, value
+
+
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
 
 
 def report(kind: str, sigma: float, runs: list[dict], threshold: float) -> None:

@@ -2,8 +2,9 @@
 
 Part 1 (one update = minibatch sample + loss + backward + Adam + target update), side by side
 in one process on the same data: TorchRL's stock ``SACLoss`` (its vmap over critic copies,
-tensordict plumbing) and ``SpectralSACLoss`` on the same modules, with the spectral critic and
-with the MLP baseline critic, for batch 256 / 1024 and m = 512 / 4096.
+tensordict plumbing) and ``SpectralSACLoss`` on the same modules, eager and under
+``torch.compile`` (what the trainer runs), with the spectral critic and with the MLP baseline
+critic, for batch 256 / 1024 and m = 512 / 4096.
 
 Part 2: the whole pipeline (Collector over 8 parallel envs, replay buffer, updates; one update
 per environment step; evaluations excluded) in updates per second.
@@ -47,15 +48,21 @@ def make_loss(system, kind: str, m: int, cls=SpectralSACLoss):
     return loss
 
 
-def time_updates(loss, rb, batch, n) -> dict[str, float]:
+def time_updates(loss, rb, batch, n, compiled=False) -> dict[str, float]:
+    """Mean seconds per part of an update over ``n`` updates (after 10 unmeasured ones, which
+    also absorb the compilation when ``compiled``)."""
+    keys = loss.batch_keys if compiled else None
+    forward = torch.compile(loss) if compiled else loss
     opt = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)
     updater = SoftUpdate(loss, tau=0.005)
     parts = {"sample": 0.0, "loss": 0.0, "backward": 0.0, "adam": 0.0, "target": 0.0}
     for i in range(n + 10):
         t0 = time.perf_counter()
         td = rb.sample(batch)
+        if keys is not None:
+            td = td.select(*keys)
         t1 = time.perf_counter()
-        out = loss(td)
+        out = forward(td)
         total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
         t2 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
@@ -93,9 +100,13 @@ def main() -> None:
         ("mlp", 0, 256),
         ("mlp", 0, 1024),
     ]:
-        for name, cls in (("torchrl SACLoss", SACLoss), ("SpectralSACLoss", SpectralSACLoss)):
+        for name, cls, compiled in (
+            ("torchrl SACLoss", SACLoss, False),
+            ("SpectralSACLoss", SpectralSACLoss, False),
+            ("SpectralSACLoss compiled", SpectralSACLoss, True),
+        ):
             loss = make_loss(env.system, kind, m, cls)
-            p = time_updates(loss, rb, batch, args.updates)
+            p = time_updates(loss, rb, batch, args.updates, compiled)
             label = f"{'spectral m=' + str(m) if kind == 'rff' else 'MLP critic':16s} B={batch:<5d} {name:24s}"
             print(
                 f"{label} {p['sample'] * 1e3:5.2f} {p['loss'] * 1e3:6.2f} {p['backward'] * 1e3:6.2f} "

@@ -51,7 +51,13 @@ actor = make_actor(system, hidden=(256, 256))
 loss = SpectralSACLoss(actor, critic, num_qvalue_nets=2, alpha_init=0.1)
 loss.make_value_estimator(gamma=system.gamma)
 target_update = SoftUpdate(loss, tau=0.005)
-optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+optimizer = torch.optim.Adam(
+    [  # the trainer's defaults: a slower actor keeps the linear critic's policy from oscillating
+        {"params": list(loss.actor_network_params.values(True, True)), "lr": 1e-4},
+        {"params": list(loss.qvalue_network_params.values(True, True)), "lr": 3e-4},
+        {"params": [loss.log_alpha], "lr": 3e-4},
+    ]
+)
 
 # 4. Data: a Collector (1000 uniformly random warm-up frames) and a replay buffer.
 collector = Collector(

@@ -140,13 +140,17 @@ class SACConfig(TrainConfig):
     """SDEC-SAC (the paper's practical SDEC) and its MLP-critic baseline.
 
     Defaults follow the authors' settings where they serve (actor MLP 2x256, log-std in [-5, 2],
-    Adam 3e-4, initial temperature 0.1 learned with target entropy ``-action_dim``, Polyak
-    ``tau = 0.005``, two critic heads, bandwidth 1, the features normalised by a LayerNorm with
-    a learnable gain and scaled by 10: without it the linear head plateaus about 8 points lower
-    on the pendulum) and differ where this library's measurements say so: ReLU rather than ELU
-    in the actor (torch's CPU ELU goes through ``expm1`` and costs 0.3 ms of a 3.5 ms update,
-    with the same learning curves), batch 256 rather than 1024, a 1000-step warm-up, a target
-    update every step, and the loss compiled with ``torch.compile`` (see benchmarks/RESULTS.md).
+    Adam 3e-4 for the critic and the temperature, initial temperature 0.1 learned with target
+    entropy ``-action_dim``, Polyak ``tau = 0.005``, two critic heads, bandwidth 1, the features
+    normalised by a LayerNorm with a learnable gain and scaled by 10: without it the linear head
+    plateaus about 8 points lower on the pendulum) and differ where this library's measurements
+    say so: ReLU rather than ELU in the actor (torch's CPU ELU goes through ``expm1`` and costs
+    0.3 ms of a 3.5 ms update, with the same learning curves), an actor learning rate of 1e-4
+    rather than 3e-4 (with 3e-4 the random-feature critic's policy lost its swing-up from some
+    starts in one seed of three for several evaluations, down to -400; with 1e-4 no seed's
+    evaluation after 5,000 steps fell below -184 at sigma = 1), batch 256 rather than 1024, a
+    1000-step warm-up, a target update every step, and the loss compiled with ``torch.compile``
+    (see benchmarks/RESULTS.md).
 
     Attributes:
         features: ``rff`` (random Fourier), ``nystrom`` or ``mlp`` (the SAC baseline critic).
@@ -188,7 +192,7 @@ class SACConfig(TrainConfig):
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
     actor_activation: str = "relu"
-    actor_lr: float = 3e-4
+    actor_lr: float = 1e-4
     critic_lr: float = 3e-4
     alpha_lr: float = 3e-4
     alpha_init: float = 0.1
