@@ -7,6 +7,7 @@ protocol of ../shared/SYSTEMS.md. Prints the seed-averaged return and wall-clock
 iteration.
 
     python benchmarks/npg_pendulum.py [--iterations 10] [--seeds 0 1 2] [--threads 2]
+        [--sigmas 0 1] [--step-size ETA] [--occupancy]
 """
 
 from __future__ import annotations
@@ -28,10 +29,17 @@ def main() -> None:
     parser.add_argument("--features", default="rff", choices=["rff", "nystrom"])
     parser.add_argument("--samples", type=int, default=20_000)
     parser.add_argument("--step-size", type=float, default=None)
+    parser.add_argument(
+        "--occupancy",
+        action="store_true",
+        help="sample the discounted occupancy measure (NPGConfig.occupancy)",
+    )
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     extra = {} if args.step_size is None else {"step_size": args.step_size}
+    if args.occupancy:
+        extra["occupancy"] = True
     print(
         f"# pendulum, Algorithm 1 ({args.features}), {args.samples} samples per iteration, "
         f"seeds {args.seeds}, {args.threads} thread(s), torch {torch.__version__}"
@@ -55,7 +63,11 @@ def main() -> None:
                 runs.append(trainer.train())
             evals = [r["evaluations"] for r in runs]
             k = min(len(e) for e in evals)
-            print(f"\n## sigma = {sigma:g} (step size {config.step_size}, {len(runs)} seeds)")
+            print(
+                f"\n## sigma = {sigma:g} (step size {config.step_size}"
+                + (", occupancy sampling" if config.occupancy else "")
+                + f", {len(runs)} seeds)"
+            )
             print(
                 f"{'iteration':>9s} {'frames':>8s} {'return':>8s} {'min seed':>9s} {'time (s)':>9s}"
             )
