@@ -116,11 +116,7 @@ class NPGTrainer(Trainer):
         return {
             "actor": self.actor.state_dict(),
             "lspe": self.lspe.state_dict(),
-            "collector": {
-                k: v for k, v in self.collector.state_dict().items() if k in ("frames", "iter")
-            },
-            "carrier": self.collector._carrier.clone(),
-            "env_rng": self.base_env.rng.get_state(),
+            **self.collection_state_dict(),
             "resets_rng": None if self.resets is None else self.resets.generator.get_state(),
             "iteration": self.iteration,
         }
@@ -128,14 +124,7 @@ class NPGTrainer(Trainer):
     def load_algo_state_dict(self, state: dict[str, Any]) -> None:
         self.actor.load_state_dict(state["actor"])
         self.lspe.load_state_dict(state["lspe"])
-        self.collector._frames = state["collector"]["frames"]
-        self.collector._iter = state["collector"]["iter"]
-        self.collector._carrier.update(state["carrier"], inplace=True)
-        self.base_env.rng.set_state(state["env_rng"])
+        self.load_collection_state_dict(state)
         if self.resets is not None:
             self.resets.generator.set_state(state["resets_rng"])
         self.iteration = int(state["iteration"])
-
-    def close(self) -> None:
-        if not self.collector.closed:
-            self.collector.shutdown()

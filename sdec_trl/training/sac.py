@@ -191,17 +191,12 @@ class SACTrainer(Trainer):
         return metrics
 
     def algo_state_dict(self) -> dict[str, Any]:
-        rng = self.base_env.rng.get_state()
         return {
             "loss": self.loss.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "target_updater": self.target_updater.state_dict(),
             "replay_buffer": self.replay_buffer.state_dict(),
-            "collector": {
-                k: v for k, v in self.collector.state_dict().items() if k in ("frames", "iter")
-            },
-            "carrier": self.collector._carrier.clone(),
-            "env_rng": rng,
+            **self.collection_state_dict(),
             "num_updates": self.num_updates,
             "update_credit": self._update_credit,
         }
@@ -211,18 +206,9 @@ class SACTrainer(Trainer):
         self.optimizer.load_state_dict(state["optimizer"])
         self.target_updater.load_state_dict(state["target_updater"])
         self.replay_buffer.load_state_dict(state["replay_buffer"])
-        self.collector._frames = state["collector"]["frames"]
-        self.collector._iter = state["collector"]["iter"]
-        # The collector carries the environments' current step (state, observation, step
-        # counter) between batches; restore it so the resumed run continues those episodes.
-        self.collector._carrier.update(state["carrier"].to(self.device), inplace=True)
-        self.base_env.rng.set_state(state["env_rng"])
+        self.load_collection_state_dict(state)
         self.num_updates = int(state["num_updates"])
         self._update_credit = float(state["update_credit"])
-
-    def close(self) -> None:
-        if not self.collector.closed:
-            self.collector.shutdown()
 
 
 _TERMS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")

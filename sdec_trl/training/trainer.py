@@ -126,6 +126,25 @@ class Trainer:
     def load_algo_state_dict(self, state: dict[str, Any]) -> None:
         raise NotImplementedError
 
+    # The collector carries the environments' current step (state, observation, step counter)
+    # between batches; with its frame counter and the environments' generator it is what a
+    # resumed run needs to continue the very same episodes. Trainers that collect with
+    # ``self.collector`` over ``self.base_env`` (a ControlEnv) put these in their state.
+    def collection_state_dict(self) -> dict[str, Any]:
+        return {
+            "collector": {
+                k: v for k, v in self.collector.state_dict().items() if k in ("frames", "iter")
+            },
+            "carrier": self.collector._carrier.clone(),
+            "env_rng": self.base_env.rng.get_state(),
+        }
+
+    def load_collection_state_dict(self, state: dict[str, Any]) -> None:
+        self.collector._frames = state["collector"]["frames"]
+        self.collector._iter = state["collector"]["iter"]
+        self.collector._carrier.update(state["carrier"].to(self.device), inplace=True)
+        self.base_env.rng.set_state(state["env_rng"])
+
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -252,7 +271,10 @@ class Trainer:
         }
 
     def close(self) -> None:
-        """Releases the collector and environments (subclasses extend it)."""
+        """Releases the collector (if any) and its environments (subclasses extend it)."""
+        collector = getattr(self, "collector", None)
+        if collector is not None and not collector.closed:
+            collector.shutdown()
 
     @staticmethod
     def check_finite(
