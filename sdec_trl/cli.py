@@ -65,13 +65,16 @@ def _add_config_arguments(parser: argparse.ArgumentParser, config_classes) -> No
 
 
 def _defaults_help(name: str, config_classes) -> str:
-    shown = []
-    for cls in config_classes:
-        for f in dataclasses.fields(cls):
-            if f.name == name and f.default is not dataclasses.MISSING:
-                shown.append(f"{f.default} ({cls.algo})")
-    values = {s.split(" (")[0] for s in shown}
-    return shown[0].split(" (")[0] if len(values) == 1 else ", ".join(shown)
+    """``"15000"`` when every algorithm has the same default, else ``"15000 (sac), 400000 (npg)"``."""
+    defaults = [
+        (f.default, cls.algo)
+        for cls in config_classes
+        for f in dataclasses.fields(cls)
+        if f.name == name and f.default is not dataclasses.MISSING
+    ]
+    if len({str(value) for value, _ in defaults}) == 1:
+        return str(defaults[0][0])
+    return ", ".join(f"{value} ({algo})" for value, algo in defaults)
 
 
 # ---------------------------------------------------------------------------- train
