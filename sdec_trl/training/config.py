@@ -173,9 +173,10 @@ class SACConfig(TrainConfig):
             whole collection rounds of ``num_envs * steps_per_round`` frames).
         steps_per_round: env steps per env between two rounds of updates.
         updates_per_step: gradient updates per collected frame (the update-to-data ratio).
-        compile: compile the loss (forward and backward) with ``torch.compile``: about 1.7 times
-            the updates per second, for a one-off compilation of 5 to 15 s (cached across runs);
-            falls back to eager execution, with a warning, where compilation fails.
+        compile: compile the loss (forward and backward) with ``torch.compile``: about 1.3 times
+            the updates per second (benchmarks/RESULTS.md), for a one-off compilation of about
+            5 s with torch's on-disk cache warm, about 20 s on a fresh machine; falls back to
+            eager execution, with a warning, where compilation fails.
     """
 
     algo: ClassVar[str] = "sac"
