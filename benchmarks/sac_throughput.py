@@ -2,9 +2,10 @@
 
 Part 1 (one update = minibatch sample + loss + backward + Adam + target update), side by side
 in one process on the same data: TorchRL's stock ``SACLoss`` (its vmap over critic copies,
-tensordict plumbing) and ``SpectralSACLoss`` on the same modules, eager and under
-``torch.compile`` (what the trainer runs), with the spectral critic and with the MLP baseline
-critic, for batch 256 / 1024 and m = 512 / 4096.
+tensordict plumbing) and ``SpectralSACLoss`` on the same modules, eager, with the loss under
+``torch.compile``, and as one compiled ``FusedUpdate`` (loss, gradients, Adam and the Polyak
+update in one graph: what the trainer runs), with the spectral critic and with the MLP
+baseline critic, for batch 256 / 1024 and m = 512 / 4096.
 
 Part 2: the whole pipeline (Collector over 8 parallel envs, replay buffer, updates; one update
 per environment step; evaluations excluded) in updates per second.
@@ -27,6 +28,7 @@ from sdec_trl import make_env
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
 from sdec_trl.training import SACConfig, SACTrainer
+from sdec_trl.training.update import FusedUpdate
 from sdec_trl.transforms import RandomFourierFeatures
 
 
@@ -48,13 +50,17 @@ def make_loss(system, kind: str, m: int, cls=SpectralSACLoss):
     return loss
 
 
-def time_updates(loss, rb, batch, n, compiled=False) -> dict[str, float]:
+def time_updates(loss, rb, batch, n, mode="eager") -> dict[str, float]:
     """Mean seconds per part of an update over ``n`` updates (after 10 unmeasured ones, which
-    also absorb the compilation when ``compiled``)."""
-    keys = loss.batch_keys if compiled else None
-    forward = torch.compile(loss) if compiled else loss
+    also absorb the compilation). ``mode``: ``"eager"``, ``"compiled"`` (the loss under
+    torch.compile, then eager backward / Adam / SoftUpdate) or ``"fused"`` (one compiled
+    FusedUpdate: its whole step is reported under "loss")."""
+    keys = loss.batch_keys if mode != "eager" else None
     opt = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)
     updater = SoftUpdate(loss, tau=0.005)
+    terms = ["loss_actor", "loss_qvalue", "loss_alpha"]
+    fused = FusedUpdate(loss, opt, terms, target_updater=updater) if mode == "fused" else None
+    forward = torch.compile(loss) if mode == "compiled" else loss
     parts = {"sample": 0.0, "loss": 0.0, "backward": 0.0, "adam": 0.0, "target": 0.0}
     for i in range(n + 10):
         t0 = time.perf_counter()
@@ -62,16 +68,20 @@ def time_updates(loss, rb, batch, n, compiled=False) -> dict[str, float]:
         if keys is not None:
             td = td.select(*keys)
         t1 = time.perf_counter()
-        out = forward(td)
-        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-        t2 = time.perf_counter()
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        t3 = time.perf_counter()
-        opt.step()
-        t4 = time.perf_counter()
-        updater.step()
-        t5 = time.perf_counter()
+        if fused is not None:
+            fused(td)
+            t2 = t3 = t4 = t5 = time.perf_counter()
+        else:
+            out = forward(td)
+            total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+            t2 = time.perf_counter()
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            t3 = time.perf_counter()
+            opt.step()
+            t4 = time.perf_counter()
+            updater.step()
+            t5 = time.perf_counter()
         if i >= 10:
             for key, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
                 parts[key] += dt / n
@@ -100,13 +110,14 @@ def main() -> None:
         ("mlp", 0, 256),
         ("mlp", 0, 1024),
     ]:
-        for name, cls, compiled in (
-            ("torchrl SACLoss", SACLoss, False),
-            ("SpectralSACLoss", SpectralSACLoss, False),
-            ("SpectralSACLoss compiled", SpectralSACLoss, True),
+        for name, cls, mode in (
+            ("torchrl SACLoss", SACLoss, "eager"),
+            ("SpectralSACLoss", SpectralSACLoss, "eager"),
+            ("SpectralSACLoss compiled", SpectralSACLoss, "compiled"),
+            ("FusedUpdate compiled", SpectralSACLoss, "fused"),
         ):
             loss = make_loss(env.system, kind, m, cls)
-            p = time_updates(loss, rb, batch, args.updates, compiled)
+            p = time_updates(loss, rb, batch, args.updates, mode)
             label = f"{'spectral m=' + str(m) if kind == 'rff' else 'MLP critic':16s} B={batch:<5d} {name:24s}"
             print(
                 f"{label} {p['sample'] * 1e3:5.2f} {p['loss'] * 1e3:6.2f} {p['backward'] * 1e3:6.2f} "

@@ -1,5 +1,6 @@
 """SDEC-SAC's loss: the same numbers as TorchRL's SACLoss, a hand computation, the gradients."""
 
+import copy
 import math
 
 import pytest
@@ -224,3 +225,18 @@ def test_bad_input():
         SpectralSACLoss(actor, critic, num_qvalue_nets=0)
     with pytest.raises(ValueError, match="features must be a SpectralFeatures"):
         SpectralCritic(torch.nn.Linear(3, 3))
+
+
+def test_deepcopy_trains_its_own_parameters():
+    loss = spectral_loss("rff")
+    twin = copy.deepcopy(loss)
+    data = batch()
+    torch.manual_seed(5)
+    expected = loss(data)["loss_actor"]
+    torch.manual_seed(5)
+    out = twin(data)
+    torch.testing.assert_close(out["loss_actor"], expected)
+    out["loss_actor"].backward()
+    grads = [p.grad for p in twin.actor_network_params.values(True, True)]
+    assert all(g is not None and g.abs().sum() > 0 for g in grads)
+    assert all(p.grad is None for p in loss.actor_network_params.values(True, True))

@@ -156,6 +156,28 @@ def test_gradients_flow_through_f_and_r_to_the_action_and_match_finite_differenc
         assert grad.abs().min() > 0  # the action really moves the features
 
 
+@pytest.mark.parametrize("alpha", [0.0, 0.3])
+# (dynamo, resuming after the overflow check's graph break, reads a non-leaf's .grad)
+@pytest.mark.filterwarnings("ignore:The .grad attribute of a Tensor that is not a leaf")
+def test_compiled_feature_map_equals_eager_values_and_gradients(alpha):
+    """Under torch.compile the projection is unrolled (see feature_map): same numbers."""
+    feats = RandomFourierFeatures(make_system("pendulum"), 64, alpha=alpha, seed=0)
+    s = torch.randn(32, 2)
+    a = torch.randn(32, 1, requires_grad=True)
+    w = torch.randn(65)
+
+    def f(s, a):
+        return feats.phi(s, a) @ w
+
+    compiled = torch.compile(f)  # (alpha > 0: the overflow check breaks the graph)
+    eager = f(s, a)
+    got = compiled(s, a)
+    torch.testing.assert_close(got, eager, rtol=1e-5, atol=1e-5)
+    grad_eager = torch.autograd.grad(eager.sum(), a)[0]
+    grad = torch.autograd.grad(compiled(s, a).sum(), a)[0]
+    torch.testing.assert_close(grad, grad_eager, rtol=1e-4, atol=1e-4)
+
+
 # ---------------------------------------------------------------------------- Nystrom
 @pytest.mark.parametrize("alpha", [0.0, 0.4])
 def test_nystrom_with_m_equal_n_is_exact_on_the_landmarks(alpha):

@@ -30,6 +30,8 @@ object and gives the same numbers for the same random draws (the tests check it)
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
@@ -128,6 +130,16 @@ class SpectralSACLoss(SACLoss):
         self.__dict__["_actor_net"] = net
         self.register_buffer("action_low", low)
         self.register_buffer("action_high", high)
+
+    def __deepcopy__(self, memo):
+        # deepcopy copies actor_network_params (a TensorDictParams) apart from the parameters
+        # of the actor's modules, which forward calls directly: link them again, or a copy
+        # would train parameters its forward never reads
+        new = self.__class__.__new__(self.__class__)
+        memo[id(self)] = new
+        new.__dict__.update(copy.deepcopy(self.__dict__, memo))
+        new.actor_network_params.to_module(new.actor_network)
+        return new
 
     # ------------------------------------------------------------------ critic ensemble
     def _make_vmap(self) -> None:

@@ -8,7 +8,6 @@ the evaluation protocol, CSV logs, checkpoints and the progress bar.
 
 from __future__ import annotations
 
-import warnings
 from typing import Any
 
 import torch
@@ -24,6 +23,7 @@ from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
 from sdec_trl.training.components import make_features
 from sdec_trl.training.config import SACConfig
 from sdec_trl.training.trainer import Trainer
+from sdec_trl.training.update import FusedUpdate
 
 __all__ = ["SACTrainer", "make_sac_components"]
 
@@ -116,45 +116,25 @@ class SACTrainer(Trainer):
         self._batches = iter(self.collector)
         self.num_updates = 0
         self._update_credit = 0.0
-        self._compiled = torch.compile(self._loss_terms) if cfg.compile else None
+        # loss, gradients, Adam and the Polyak update in one (compiled) function
+        self._step = FusedUpdate(
+            self.loss,
+            self.optimizer,
+            _TERMS[:3],
+            _TERMS,
+            target_updater=self.target_updater,
+            compile=cfg.compile,
+        )
 
     def policy(self):
         return self.actor
 
-    def _loss_terms(self, batch) -> dict[str, torch.Tensor]:
-        out = self.loss(batch)
-        return {k: out[k] for k in _TERMS}
-
-    def _compute_losses(self, batch) -> dict[str, torch.Tensor]:
-        if self._compiled is None:
-            return self._loss_terms(batch)
-        try:
-            with warnings.catch_warnings():
-                # tensordict's deprecation notice about a dynamo setting, raised when compiling
-                warnings.filterwarnings(
-                    "ignore", message=".*inline_inbuilt_nn_modules", category=FutureWarning
-                )
-                return self._compiled(batch)
-        except Exception as err:  # no C++ compiler, an unsupported platform, ...
-            warnings.warn(
-                f"torch.compile of the SAC loss failed ({type(err).__name__}: {err}); "
-                "continuing without compilation (compile=False).",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            self._compiled = None
-            return self._loss_terms(batch)
-
     def _update(self, batch) -> torch.Tensor:
         """One gradient step; returns the detached ``_TERMS`` (checked once per round)."""
-        out = self._compute_losses(batch)
-        self.optimizer.zero_grad(set_to_none=True)
-        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        self.optimizer.step()
+        every = self.config.target_update_every
+        terms = self._step(batch, update_target=(self.num_updates + 1) % every == 0)
         self.num_updates += 1
-        if self.num_updates % self.config.target_update_every == 0:
-            self.target_updater.step()
-        return torch.stack([out[k].detach() for k in _TERMS])
+        return terms
 
     def train_round(self) -> dict[str, float]:
         cfg = self.config

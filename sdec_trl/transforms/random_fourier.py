@@ -12,6 +12,9 @@ from sdec_trl.transforms.spectral import SpectralFeatures
 
 __all__ = ["RandomFourierFeatures"]
 
+# widest obs(f(s, a)) whose projection is unrolled under torch.compile (see feature_map)
+_UNROLL_MAX_WIDTH = 16
+
 
 class RandomFourierFeatures(SpectralFeatures):
     r"""Random Fourier spectral dynamics embedding ``phi_rf(s, a) = [psi_rf(s, a), r(s, a)]``.
@@ -100,9 +103,20 @@ class RandomFourierFeatures(SpectralFeatures):
         if self.alpha != 0.0:
             omega = omega * (1.0 / math.sqrt(1.0 - self.alpha**2))
         # cos(x) = sin(x + pi/2): torch's CPU sin is several times faster than its cos
+        if torch.compiler.is_compiling() and self.obs_dim <= _UNROLL_MAX_WIDTH:
+            # the product z @ omega has a tiny inner dimension: as obs_dim multiply-adds
+            # inductor fuses it with the sine (and what follows) instead of writing [B, m]
+            # from a GEMM that is all memory traffic (8% of a compiled SAC update, m = 512)
+            arg = phase + 0.5 * math.pi
+            for k in range(self.obs_dim):
+                arg = arg + z[..., k : k + 1] * omega[k]
+            return self._scaled(arg.sin(), z)
         arg = torch.addmm(phase + 0.5 * math.pi, z.reshape(-1, self.obs_dim), omega)
         psi = arg.sin() if needs_graph(z) else arg.sin_()
-        psi = psi.reshape(*z.shape[:-1], self.num_features)
+        return self._scaled(psi.reshape(*z.shape[:-1], self.num_features), z)
+
+    def _scaled(self, psi: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """``psi`` times the Bochner scale ``g_alpha(z) / alpha^d`` (none for ``alpha = 0``)."""
         if self.alpha == 0.0:
             return psi
         return psi * feature_scale(z, self.alpha, self.bandwidth).unsqueeze(-1)
