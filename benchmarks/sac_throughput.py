@@ -8,9 +8,11 @@ update in one graph: what the trainer runs), with the spectral critic and with t
 baseline critic, for batch 256 / 1024 and m = 512 / 4096.
 
 Part 2: the whole pipeline (Collector over 8 parallel envs, replay buffer, updates; one update
-per environment step; evaluations excluded) in updates per second.
+per environment step; evaluations excluded) in updates per second: over the whole run, and
+after the first round of updates (which compiles the step: about 5 s with torch's on-disk
+cache warm, more on a fresh machine).
 
-    python benchmarks/sac_throughput.py [--threads 2] [--frames 8000]
+    python benchmarks/sac_throughput.py [--threads 2] [--frames 8000] [--parts 12]
 """
 
 from __future__ import annotations
@@ -94,12 +96,20 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--updates", type=int, default=200)
     parser.add_argument("--frames", type=int, default=8000)
+    parser.add_argument("--parts", default="12", help="which parts to run: 1, 2 or 12")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     env = make_env("pendulum", num_envs=16, sigma=1.0, seed=0)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000))
     rb.extend(env.rollout(200, break_when_any_done=False).reshape(-1))
     print(f"# pendulum, {args.threads} thread(s), torch {torch.__version__}")
+    if "1" in args.parts:
+        part1(env, rb, args)
+    if "2" in args.parts:
+        part2(args)
+
+
+def part1(env, rb, args) -> None:
     print(
         "\n## Part 1: one update, ms (sample / loss / backward / Adam / target -> total, updates/s)"
     )
@@ -125,7 +135,12 @@ def main() -> None:
                 f"{1 / p['total']:6.0f}/s"
             )
 
-    print("\n## Part 2: the training loop (collection included, evaluations excluded)")
+
+def part2(args) -> None:
+    print(
+        "\n## Part 2: the training loop (collection included, evaluations excluded): the whole"
+        "\n## run, the first round of updates (compilation), and the rounds after it"
+    )
     for kind, m, batch in [
         ("rff", 512, 256),
         ("nystrom", 512, 256),
@@ -148,12 +163,26 @@ def main() -> None:
         )
         with tempfile.TemporaryDirectory() as tmp:
             trainer = SACTrainer(config, tmp, progress=False)
+            rounds = []  # (updates, seconds) of each round, collection included
+            train_round = trainer.train_round
+
+            def timed_round(trainer=trainer, train_round=train_round, rounds=rounds):
+                before, start = trainer.num_updates, time.perf_counter()
+                out = train_round()
+                rounds.append((trainer.num_updates - before, time.perf_counter() - start))
+                return out
+
+            trainer.train_round = timed_round
             summary = trainer.train()
         seconds = summary["elapsed_s"] - summary["eval_s"]
+        first = next(i for i, (n, _) in enumerate(rounds) if n > 0)
+        steady_updates = sum(n for n, _ in rounds[first + 1 :])
+        steady_seconds = sum(dt for _, dt in rounds[first + 1 :])
         label = f"{kind} m={m}" if kind != "mlp" else "MLP critic"
         print(
             f"{label:16s} B={batch:<5d} {trainer.num_updates} updates, {summary['frames']} frames in "
-            f"{seconds:6.1f} s: {trainer.num_updates / seconds:6.0f} updates/s"
+            f"{seconds:6.1f} s: {trainer.num_updates / seconds:5.0f}/s; first update round "
+            f"{rounds[first][1]:5.1f} s; after it {steady_updates / steady_seconds:5.0f} updates/s"
         )
 
 

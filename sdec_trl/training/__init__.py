@@ -18,12 +18,14 @@ from sdec_trl.training.npg import NPGTrainer, make_npg_components
 from sdec_trl.training.run import RunDirectory, append_evaluation_row, read_scalar
 from sdec_trl.training.sac import SACTrainer, make_sac_components
 from sdec_trl.training.trainer import Trainer, TrainingDivergedError
+from sdec_trl.training.update import FusedUpdate
 
 __all__ = [
     "EVAL_EPISODES",
     "EVAL_SEED",
     "FEATURES",
     "EvaluationResult",
+    "FusedUpdate",
     "NPGConfig",
     "NPGTrainer",
     "RunDirectory",

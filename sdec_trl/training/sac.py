@@ -2,8 +2,10 @@
 
 ControlEnv (batched) -> Collector (warm-up with random actions) -> TensorDictReplayBuffer
 (LazyTensorStorage) -> SpectralSACLoss -> one Adam step for actor, critic and temperature ->
-SoftUpdate of the target critic; the shared :class:`~sdec_trl.training.trainer.Trainer` adds
-the evaluation protocol, CSV logs, checkpoints and the progress bar.
+the Polyak update of SoftUpdate's target critic (the last three as one compiled
+:class:`~sdec_trl.training.update.FusedUpdate`); the shared
+:class:`~sdec_trl.training.trainer.Trainer` adds the evaluation protocol, CSV logs,
+checkpoints and the progress bar.
 """
 
 from __future__ import annotations

@@ -67,7 +67,7 @@ class FusedUpdate:
         >>> from sdec_trl import make_env
         >>> from sdec_trl.losses import SpectralSACLoss
         >>> from sdec_trl.modules import SpectralCritic, make_actor
-        >>> from sdec_trl.training.update import FusedUpdate
+        >>> from sdec_trl.training import FusedUpdate
         >>> from sdec_trl.transforms import RandomFourierFeatures
         >>> env = make_env("pendulum", num_envs=8, seed=0)
         >>> critic = TensorDictModule(
