@@ -129,6 +129,18 @@ def test_non_finite_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp
     assert ckpt.read_bytes() == before
 
 
+def test_target_critic_moves_every_target_update_every_updates(tmp_path):
+    trainer = SACTrainer(tiny(target_update_every=3), tmp_path / "run", progress=False)
+    batch = trainer.env.rollout(8, break_when_any_done=False).reshape(-1)
+    target = trainer.loss.target_qvalue_network_params
+    moved = []
+    for _ in range(6):
+        before = target.clone()
+        trainer._update(batch)
+        moved.append(not bool((target == before).all()))
+    assert moved == [False, False, True, False, False, True]
+
+
 def test_config_validation():
     with pytest.raises(
         ValueError, match=r"unknown features 'kernel'; expected one of \['rff', 'nystrom', 'mlp'\]"

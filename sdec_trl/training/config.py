@@ -147,10 +147,13 @@ class SACConfig(TrainConfig):
     say so: ReLU rather than ELU in the actor (torch's CPU ELU goes through ``expm1`` and costs
     0.3 ms of a 3.5 ms update, with the same learning curves), an actor learning rate of 1e-4
     rather than 3e-4 (with 3e-4 the random-feature critic's policy lost its swing-up from some
-    starts in one seed of three for several evaluations, down to -400; with 1e-4 no seed's
-    evaluation after 5,000 steps fell below -184 at sigma = 1), batch 256 rather than 1024, a
-    1000-step warm-up, a target update every step, and the loss compiled with ``torch.compile``
-    (see benchmarks/RESULTS.md).
+    starts in one seed of three for several evaluations, down to -400, also at the end of
+    training; with 1e-4, in two sets of three seeds at sigma = 1, one evaluation of one seed
+    fell to -264 and recovered at the next, the rest stayed above -185), batch 256 rather
+    than 1024, a
+    1000-step warm-up, a target update every step, and the whole update (loss, gradients, Adam,
+    Polyak averaging) compiled with ``torch.compile`` as one
+    :class:`~sdec_trl.training.update.FusedUpdate` (see benchmarks/RESULTS.md).
 
     Attributes:
         features: ``rff`` (random Fourier), ``nystrom`` or ``mlp`` (the SAC baseline critic).
@@ -173,10 +176,12 @@ class SACConfig(TrainConfig):
             whole collection rounds of ``num_envs * steps_per_round`` frames).
         steps_per_round: env steps per env between two rounds of updates.
         updates_per_step: gradient updates per collected frame (the update-to-data ratio).
-        compile: compile the loss (forward and backward) with ``torch.compile``: about 1.3 times
-            the updates per second (benchmarks/RESULTS.md), for a one-off compilation of about
-            5 s with torch's on-disk cache warm, about 20 s on a fresh machine; falls back to
-            eager execution, with a warning, where compilation fails.
+        compile: run each update (loss, gradients, Adam, the Polyak update) as one graph
+            compiled with ``torch.compile`` (:class:`~sdec_trl.training.update.FusedUpdate`):
+            about 1.9 times the updates per second of eager execution (benchmarks/RESULTS.md),
+            for a one-off compilation of about 3-6 s with torch's on-disk cache warm, 25 s
+            on a fresh machine; falls back to eager execution, with a warning, where
+            compilation fails.
     """
 
     algo: ClassVar[str] = "sac"

@@ -14,8 +14,9 @@ the same step as one function: ``torch.autograd.grad`` of the summed losses, Ada
 written out on the optimizer's own state tensors, and ``target <- target + tau (source -
 target)`` on the loss module's target parameters. Under ``torch.compile`` (with dynamo's
 ``trace_autograd_ops``) that is a single graph, forward, backward and both updates, which
-inductor fuses: the update runs about 1.4 times faster than the compiled loss followed by the
-eager ``backward`` / ``Adam.step`` / ``SoftUpdate.step`` (``benchmarks/sac_throughput.py``).
+inductor fuses: an SDEC-SAC update (m = 512, batch 256) runs 1.2-1.6 times faster than the
+compiled loss followed by the eager ``backward`` / ``Adam.step`` / ``SoftUpdate.step``, and
+5 times faster than TorchRL's stock ``SACLoss`` (``benchmarks/sac_throughput.py``).
 
 The arithmetic is Adam's (Kingma and Ba 2015) exactly as :class:`torch.optim.Adam` states it
 (``amsgrad=False``, no weight decay), with the optimizer's hyper-parameters read at each call
