@@ -25,11 +25,12 @@ def batch():
     return data
 
 
-def setup(critic="rff"):
-    """A loss, an Adam over its three groups (distinct learning rates) and a SoftUpdate."""
+def setup(critic="rff", alpha=0.0):
+    """A SpectralSACLoss on random features (alpha: their Bochner scale) or an MLP critic."""
     system = ENV.system
     if critic == "rff":
-        net = SpectralCritic(RandomFourierFeatures(system, 32, seed=0), normalize=True, scale=3.0)
+        feats = RandomFourierFeatures(system, 32, alpha=alpha, seed=0)
+        net = SpectralCritic(feats, normalize=True, scale=3.0)
         in_keys = ["state", "action"]
     else:
         net = MLPCritic(3, 1, hidden=(16, 16))
@@ -73,8 +74,8 @@ def assert_same_state(a, b, rtol, atol):
         torch.testing.assert_close(sa[key], sb[key], rtol=rtol, atol=atol, msg=key)
 
 
-def run_pair(critic, steps, compile, rtol, atol):
-    ref = setup(critic)
+def run_pair(critic, steps, compile, rtol, atol, alpha=0.0):
+    ref = setup(critic, alpha)
     fused = copy.deepcopy(ref)
     ref_opt, ref_upd = parts(ref)
     opt, upd = parts(fused)
@@ -108,10 +109,13 @@ def test_eager_step_equals_backward_adam_and_soft_update(critic):
     assert moved > 1e-3
 
 
-def test_compiled_step_equals_backward_adam_and_soft_update():
+# alpha > 0: the features' overflow check breaks the graph; the step must stay right
+@pytest.mark.parametrize("alpha", [0.0, 0.3])
+@pytest.mark.filterwarnings("ignore:The .grad attribute of a Tensor that is not a leaf")
+def test_compiled_step_equals_backward_adam_and_soft_update(alpha):
     # inductor draws its own random numbers unless told to use eager's generator
     with torch._inductor.config.patch(fallback_random=True):
-        _, _, _, _, step = run_pair("rff", steps=4, compile=True, rtol=1e-4, atol=1e-5)
+        _, _, _, _, step = run_pair("rff", 4, True, rtol=1e-4, atol=1e-5, alpha=alpha)
     assert step.compiled
 
 
