@@ -150,9 +150,8 @@ class SACConfig(TrainConfig):
     starts in one seed of three for several evaluations, down to -400, also at the end of
     training; with 1e-4, in two sets of three seeds at sigma = 1, one evaluation of one seed
     fell to -264 and recovered at the next, the rest stayed above -185), batch 256 rather
-    than 1024, a
-    1000-step warm-up, a target update every step, and the whole update (loss, gradients, Adam,
-    Polyak averaging) compiled with ``torch.compile`` as one
+    than 1024, a 1000-step warm-up, a target update every step, and the whole update (loss,
+    gradients, Adam, Polyak averaging) compiled with ``torch.compile`` as one
     :class:`~sdec_trl.training.update.FusedUpdate` (see benchmarks/RESULTS.md).
 
     Attributes:

@@ -58,8 +58,9 @@ class FusedUpdate:
 
     Raises:
         ValueError: if ``optimizer`` is not a plain ``torch.optim.Adam`` (``amsgrad``,
-            ``weight_decay``, ``maximize`` or ``differentiable`` set), trains nothing, or
-            ``loss_keys`` is empty.
+            ``weight_decay``, ``decoupled_weight_decay``, ``maximize`` or ``differentiable``
+            set) or trains nothing, if ``loss_keys`` is empty, or if ``target_updater`` is
+            not a SoftUpdate.
 
     Examples:
         >>> import torch
