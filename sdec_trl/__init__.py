@@ -6,15 +6,17 @@ Importing the package registers the ``sdec_trl/...`` gymnasium environments.
 """
 
 from sdec_trl.envs import ControlEnv, ControlSystemGymEnv, make_env, register_gym_envs
+from sdec_trl.errors import NonFiniteError
 from sdec_trl.systems import SYSTEMS, ControlSystem, make_system
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "SYSTEMS",
     "ControlEnv",
     "ControlSystem",
     "ControlSystemGymEnv",
+    "NonFiniteError",
     "__version__",
     "make_env",
     "make_system",

@@ -9,14 +9,28 @@ the TensorDict, which lets planners and tests reset it to any state with ``set_s
 
 from __future__ import annotations
 
+import operator
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from sdec_trl.errors import NonFiniteError
 from sdec_trl.systems import ControlSystem, make_system
 
-__all__ = ["ControlEnv", "make_env"]
+__all__ = ["ControlEnv", "check_seed", "make_env"]
+
+
+def check_seed(seed) -> int:
+    """A seed is an integer in ``[0, 2**64)`` (what ``torch.Generator.manual_seed`` takes)."""
+    try:
+        value = operator.index(seed) if not isinstance(seed, bool) else None
+    except TypeError:
+        value = None
+    if value is None or not 0 <= value < 2**64:
+        raise ValueError(f"seed must be an integer in [0, 2**64), got {seed!r}.")
+    return value
 
 
 class ControlEnv(EnvBase):
@@ -44,8 +58,9 @@ class ControlEnv(EnvBase):
         seed (int, optional): seed of the env's generator; a random one if ``None``.
         dtype (torch.dtype, optional): floating dtype of states, observations, actions and
             rewards. Defaults to ``torch.float32``.
-        check_finite (bool, optional): raise as soon as a step produces a non-finite state
-            (one device synchronisation per step). Defaults to ``True``.
+        check_finite (bool, optional): raise :class:`~sdec_trl.errors.NonFiniteError` as soon
+            as a step produces a non-finite next state or reward, naming the function at fault
+            (one device synchronisation per step for both). Defaults to ``True``.
 
     Examples:
         >>> import torch
@@ -133,6 +148,7 @@ class ControlEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             seed = int(torch.randint(2**62, ()).item())
+        seed = check_seed(seed)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
 
@@ -142,19 +158,43 @@ class ControlEnv(EnvBase):
             return
         finite = torch.isfinite(state).all(-1)
         if not bool(finite.all()):
-            bad = (~finite).nonzero().flatten()[:8].tolist()
-            hint = ""
-            if action is not None and not bool(torch.isfinite(action).all()):
-                hint = " The action itself was not finite."
-            raise ValueError(
-                f"{what} of system {self.system.name!r} is not finite at env indices {bad} "
-                f"(first 8 shown).{hint}"
+            raise self._non_finite(what, "reset state", ~finite, action)
+
+    def _non_finite(self, what, function, bad, action=None) -> NonFiniteError:
+        indices = bad.nonzero().flatten()[:8].tolist()
+        hint = ""
+        if action is not None and not bool(torch.isfinite(action).all()):
+            hint = " The action itself was not finite."
+        return NonFiniteError(
+            f"{what} of system {self.system.name!r} is not finite at env indices {indices} "
+            f"(first 8 shown).{hint}",
+            function=function,
+        )
+
+    def _check_step(self, next_state, reward, action) -> None:
+        """Next state and reward finite (one device synchronisation for both)."""
+        finite_state = torch.isfinite(next_state).all(-1)
+        finite_reward = torch.isfinite(reward)
+        if bool((finite_state & finite_reward).all()):
+            return
+        if not bool(finite_state.all()):
+            raise self._non_finite(
+                "the next state s' = f(s, a) + eps (the dynamics)",
+                "dynamics",
+                ~finite_state,
+                action,
             )
+        raise self._non_finite("the reward r(s, a)", "reward", ~finite_reward, action)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         system = self.system
         state = tensordict.get("state")
         action = tensordict.get("action")
+        if action.shape[-1:] != (system.action_dim,):
+            raise ValueError(
+                f"the action of system {system.name!r} has shape {tuple(action.shape)}; expected "
+                f"(..., {system.action_dim}) = (..., action_dim)."
+            )
         reward = system.reward(state, action)
         next_state = system.dynamics(state, action)
         if self._noisy:
@@ -162,10 +202,11 @@ class ControlEnv(EnvBase):
                 next_state.shape, generator=self.rng, device=self.device, dtype=self.dtype
             )
             next_state = next_state + noise * self._noise_std
-        self._check_state(next_state, "the next state s' = f(s, a) + eps", action)
         terminated = system.is_failure(next_state)
         if self._termination_reward is not None:
             reward = torch.where(terminated, reward.new_tensor(self._termination_reward), reward)
+        if self.check_finite:
+            self._check_step(next_state, reward, action)
         step_count = tensordict.get("episode_step") + 1
         terminated = terminated.unsqueeze(-1)
         truncated = (step_count >= system.horizon) & ~terminated

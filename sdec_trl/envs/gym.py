@@ -7,12 +7,15 @@ copy in float64 and exposes float32 ``Box`` observation and action spaces.
 
 from __future__ import annotations
 
+import math
+
 from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
 import torch
 
+from sdec_trl.errors import NonFiniteError
 from sdec_trl.systems import ControlSystem, make_system
 
 __all__ = ["GYM_IDS", "ControlSystemGymEnv", "register_gym_envs"]
@@ -92,6 +95,8 @@ class ControlSystemGymEnv(gym.Env):
             self._rng = torch.Generator().manual_seed(int(self.np_random.integers(0, 2**62)))
         if options and "state" in options:
             state = torch.as_tensor(options["state"], dtype=torch.float64).reshape(-1)
+            if not bool(torch.isfinite(state).all()):
+                raise ValueError(f"options['state'] must be finite, got {state.tolist()}.")
             if state.numel() != self.system.state_dim:
                 raise ValueError(
                     f"options['state'] must have {self.system.state_dim} entries, got {state.numel()}."
@@ -118,10 +123,19 @@ class ControlSystemGymEnv(gym.Env):
                 nxt + torch.randn(nxt.shape, generator=self._rng, dtype=nxt.dtype) * self._noise_std
             )
         if not bool(torch.isfinite(nxt).all()):
-            raise ValueError(f"the next state of system {self.system.name!r} is not finite: {nxt}.")
+            raise NonFiniteError(
+                f"the next state of system {self.system.name!r} is not finite: {nxt.tolist()}.",
+                function="dynamics",
+            )
         terminated = bool(self.system.is_failure(nxt[None])[0])
         if terminated and self.system.termination_reward is not None:
             reward = self.system.termination_reward
+        if not math.isfinite(reward):
+            raise NonFiniteError(
+                f"the reward of system {self.system.name!r} is not finite ({reward}) at state "
+                f"{s[0].tolist()}, action {a[0].tolist()}.",
+                function="reward",
+            )
         self._state = nxt
         self._steps += 1
         truncated = (self._steps >= self.system.horizon) and not terminated

@@ -231,13 +231,17 @@ class ControlSystem:
         state = state.to(torch.float32)
         frac = torch.linspace(0.25, 0.75, b, dtype=torch.float64)[:, None]
         action = (self.action_low + frac * (self.action_high - self.action_low)).float()
+        probe = state.clone(), action.clone()
         nxt = self.dynamics(state, action)
+        self._check_unchanged("dynamics(state, action)", (state, action), probe)
         self._check_tensor(
             nxt, "dynamics(state, action)", (b, self.state_dim), "(batch, state_dim)"
         )
         rew = self.reward(state, action)
+        self._check_unchanged("reward(state, action)", (state, action), probe)
         self._check_tensor(rew, "reward(state, action)", (b,), "(batch,)")
         obs = self.observe(state)
+        self._check_unchanged("observe(state)", (state,), probe[:1])
         if not isinstance(obs, Tensor) or obs.dim() != 2 or obs.shape[0] != b:
             shape = tuple(obs.shape) if isinstance(obs, Tensor) else type(obs).__name__
             raise ValueError(
@@ -282,6 +286,16 @@ class ControlSystem:
                 f"angle_coordinates must be {expected}; got the repeated indices {value!r}."
             )
         return indices
+
+    @staticmethod
+    def _check_unchanged(what: str, inputs: tuple, copies: tuple) -> None:
+        """A function of the system must not write into its inputs (the env keeps them)."""
+        for name, x, y in zip(("state", "action"), inputs, copies):
+            if not torch.equal(x, y):
+                raise ValueError(
+                    f"{what} modified its input {name} in place; compute on a copy "
+                    f"(e.g. {name} = {name}.clone()) or return new tensors."
+                )
 
     @staticmethod
     def _check_tensor(value, what: str, shape: tuple, shape_doc: str) -> None:

@@ -19,6 +19,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from sdec_trl.envs import ControlEnv
+from sdec_trl.errors import NonFiniteError
 from sdec_trl.systems import ControlSystem
 
 __all__ = ["EVAL_EPISODES", "EVAL_SEED", "EvaluationResult", "evaluate_policy"]
@@ -103,8 +104,13 @@ def evaluate_policy(
         raise ValueError(f"max_steps must be >= 1, got {max_steps!r}.")
     env = ControlEnv(system, num_envs=num_episodes, device=device, seed=seed)
     t0 = time.perf_counter()
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(steps, policy, break_when_any_done=False, auto_reset=True)
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(steps, policy, break_when_any_done=False, auto_reset=True)
+    except NonFiniteError as err:
+        raise NonFiniteError(
+            f"during evaluation: {err}", function=err.function, phase="evaluation"
+        ) from None
     seconds = time.perf_counter() - t0
     reward = rollout.get(("next", "reward"))[..., 0].to(torch.float64)
     done = rollout.get(("next", "done"))[..., 0]
@@ -113,7 +119,11 @@ def evaluate_policy(
     alive = before == 0
     returns = (reward * alive).sum(1)
     if not bool(torch.isfinite(returns).all()):
-        raise ValueError("the evaluation produced non-finite returns; check the policy's actions.")
+        raise NonFiniteError(
+            "during evaluation: the returns are not finite; check the policy's actions.",
+            function="policy",
+            phase="evaluation",
+        )
     mean = float(returns.mean())
     std = float(returns.std(unbiased=False)) if num_episodes > 1 else 0.0
     return EvaluationResult(

@@ -178,12 +178,20 @@ class NystromFeatures(SpectralFeatures):
                     "or landmarks."
                 )
             low, high = self.system.observation_low, self.system.observation_high
+            what = f"system {self.system.name!r}'s observation box"
         else:
             low, high = (torch.as_tensor(v, dtype=torch.float64).reshape(-1) for v in box)
             if low.numel() != d or high.numel() != d or not bool((low < high).all()):
                 raise ValueError(
                     f"box must be (low, high) with {d} entries each and low < high, got {box!r}."
                 )
+            what = "box"
+        if not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise ValueError(
+                f"{what} must have finite bounds to sample landmarks uniformly in it, got "
+                f"low={low.tolist()}, high={high.tolist()}; pass a finite box=(low, high) or "
+                "landmarks."
+            )
         return low + (high - low) * torch.rand(num_landmarks, d, generator=gen, dtype=torch.float64)
 
     def gram(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
