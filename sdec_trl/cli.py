@@ -102,7 +102,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     summary = trainer.train()
     print(
         f"trained {config.algo} on {config.system} (sigma={config.sigma}) for {summary['frames']} "
-        f"frames in {summary['elapsed_s']:.1f} s; final evaluation return "
+        f"frames ({summary['updates']} {'iterations' if config.algo == 'npg' else 'updates'}) "
+        f"in {summary['elapsed_s']:.1f} s; final evaluation return "
         f"{summary['final_return_mean']:.2f} +- {summary['final_return_std']:.2f}; run folder {out}"
     )
     return 0
@@ -181,7 +182,7 @@ def _load_policy(run_dir, checkpoint=None):
             "with sdec_trl.training.evaluate_policy on that ControlSystem."
         )
     state = run.load_checkpoint(checkpoint)
-    if state["config"].to_dict() != config.to_dict() and state["config"].differences(config):
+    if state["config"].differences(config):
         raise ValueError(
             f"the checkpoint does not belong to the run in {run_dir}: "
             f"{state['config'].differences(config)}"
@@ -206,6 +207,20 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     out = args.out or str(Path(args.run_dirs[0]).parent / "learning_curves.png")
     path = plot_runs(args.run_dirs, out, metric=args.metric)
     print(f"wrote {path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- upgrade
+def _cmd_upgrade_checkpoint(args: argparse.Namespace) -> int:
+    from sdec_trl.training.checkpoint import upgrade_checkpoint
+
+    if not args.trust:
+        raise ValueError(
+            "upgrading reads the old checkpoint by unpickling it, which can run any code it "
+            "contains: pass --trust only for a checkpoint you wrote yourself."
+        )
+    path = upgrade_checkpoint(args.checkpoint, trust=True)
+    print(f"rewrote {path} in the safe checkpoint format")
     return 0
 
 
@@ -301,6 +316,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metric", default="eval/return_mean")
     p.set_defaults(func=_cmd_plot)
 
+    p = sub.add_parser(
+        "upgrade-checkpoint",
+        help="convert a checkpoint of sdec-trl 0.1 (pickled) to the safe format, in place",
+    )
+    p.add_argument("checkpoint", help="the checkpoint.pt file")
+    p.add_argument(
+        "--trust",
+        action="store_true",
+        help="required: the file is yours (reading the old format can run code it contains)",
+    )
+    p.set_defaults(func=_cmd_upgrade_checkpoint)
+
     p = sub.add_parser("systems", help="list the built-in systems")
     p.add_argument("--sigma", type=float, default=0.0)
     p.set_defaults(func=_cmd_systems)
@@ -319,16 +346,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sdec-trl`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    from sdec_trl.training.trainer import TrainingDivergedError
+    from sdec_trl.errors import NonFiniteError
 
     try:
         return args.func(args)
+    except NonFiniteError as err:
+        print(f"sdec-trl {args.command}: non-finite values: {err}", file=sys.stderr)
+        return 3
     except ValueError as err:
         print(f"sdec-trl {args.command}: error: {err}", file=sys.stderr)
         return 2
-    except TrainingDivergedError as err:
-        print(f"sdec-trl {args.command}: training diverged: {err}", file=sys.stderr)
-        return 3
+    except OSError as err:  # a file system that refuses (full disk, permissions)
+        print(f"sdec-trl {args.command}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -123,7 +123,7 @@ def test_non_finite_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp
         resumed.loss.qvalue_network_params["module", "head", "weight"].fill_(float("nan"))
     with pytest.raises(
         TrainingDivergedError,
-        match=r"non-finite loss at update \d+, frame \d+ .*last good checkpoint is kept",
+        match=r"non-finite loss at update \d+, frame \d+, during training .*last good checkpoint is kept",
     ):
         resumed.train()
     assert ckpt.read_bytes() == before

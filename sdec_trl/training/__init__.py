@@ -1,5 +1,6 @@
 """What the SAC pipeline and Algorithm 1 share: evaluation protocol, config, run folder, driver."""
 
+from sdec_trl.training.checkpoint import CheckpointError
 from sdec_trl.training.config import (
     FEATURES,
     NPGConfig,
@@ -24,6 +25,7 @@ __all__ = [
     "EVAL_EPISODES",
     "EVAL_SEED",
     "FEATURES",
+    "CheckpointError",
     "EvaluationResult",
     "FusedUpdate",
     "NPGConfig",

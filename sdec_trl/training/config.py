@@ -216,8 +216,17 @@ class SACConfig(TrainConfig):
             raise ValueError(
                 f"unknown features {self.features!r}; expected one of {list(FEATURES)}."
             )
-        self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
-        self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
+        for name in ("critic_hidden", "actor_hidden"):
+            widths = getattr(self, name)
+            if (
+                not isinstance(widths, (tuple, list))
+                or not widths
+                or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in widths)
+            ):
+                raise ValueError(
+                    f"{name} must be one or more integer layer widths >= 1, got {widths!r}."
+                )
+            setattr(self, name, tuple(int(h) for h in widths))
         _check_features(self)
         for name in (
             "num_critics",
@@ -239,6 +248,34 @@ class SACConfig(TrainConfig):
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must lie in (0, 1], got {self.tau!r}.")
         _int_at_least("warmup_steps", self.warmup_steps, 0)
+        self._check_some_update_runs()
+
+    def _check_some_update_runs(self) -> None:
+        """Refuses settings under which training would end without one gradient update."""
+        if self.buffer_size < self.batch_size:
+            raise ValueError(
+                f"buffer_size ({self.buffer_size}) must be >= batch_size ({self.batch_size}): "
+                "a minibatch is drawn from the replay buffer."
+            )
+        per_round = self.num_envs * self.steps_per_round
+        warmup = -(-self.warmup_steps // per_round) * per_round
+        rounds = -(-self.total_steps // per_round)
+        # the first round with updates: after the warm-up, with batch_size frames stored
+        first = max(warmup // per_round + 1, -(-self.batch_size // per_round))
+        updates = math.floor(self.updates_per_step * per_round * (rounds - first + 1) + 1e-9)
+        if rounds < first or updates < 1:
+            need = first * per_round if rounds < first else None
+            hint = (
+                f"raise total_steps to at least {need} or lower warmup_steps"
+                if need is not None
+                else "raise updates_per_step or total_steps"
+            )
+            raise ValueError(
+                f"total_steps={self.total_steps} would end before the first gradient update "
+                f"(updates start after the warm-up of {warmup} frames, warmup_steps rounded up "
+                f"to whole rounds of num_envs * steps_per_round = {per_round} frames, once the "
+                f"buffer holds batch_size={self.batch_size} frames): {hint}."
+            )
 
 
 @dataclass
@@ -313,6 +350,10 @@ def register_config(cls: type[TrainConfig]) -> type[TrainConfig]:
 
 def config_from_dict(data: dict[str, Any]) -> TrainConfig:
     """Rebuilds a config from :meth:`TrainConfig.to_dict` output."""
+    if not isinstance(data, dict):
+        raise ValueError(
+            f"a stored config must be a JSON object of settings, got a {type(data).__name__}."
+        )
     data = dict(data)
     algo = data.pop("algo", "sac")
     if algo not in _CONFIGS:
@@ -328,5 +369,16 @@ def config_from_dict(data: dict[str, Any]) -> TrainConfig:
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    """Reads a ``config.json`` written by :meth:`TrainConfig.save`."""
-    return config_from_dict(json.loads(Path(path).read_text()))
+    """Reads a ``config.json`` written by :meth:`TrainConfig.save`.
+
+    Raises:
+        ValueError: the file is not JSON, not an object, or not a valid config.
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path} is not a JSON config file ({err}).") from None
+    try:
+        return config_from_dict(data)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{path} is not a sdec-trl config: {err}") from None

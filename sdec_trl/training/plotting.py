@@ -20,8 +20,8 @@ def _label(config) -> str:
 
 
 def group_runs(run_dirs: Sequence[str | Path], metric: str = "eval/return_mean") -> dict:
-    """``label -> [(steps, values), ...]``: runs that differ only by seed share a label."""
-    groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
+    """``label -> [(steps, values, seed), ...]``: runs that differ only by seed share a label."""
+    groups: dict[str, list[tuple[np.ndarray, np.ndarray, int]]] = defaultdict(list)
     for run_dir in run_dirs:
         run = RunDirectory(run_dir)
         if not run.config_path.exists():
@@ -30,8 +30,17 @@ def group_runs(run_dirs: Sequence[str | Path], metric: str = "eval/return_mean")
         if not rows:
             raise ValueError(f"{run_dir} has no {metric!r} log yet.")
         steps, values = (np.asarray(c, dtype=float) for c in zip(*rows))
-        groups[_label(load_config(run.config_path))].append((steps, values))
+        config = load_config(run.config_path)
+        groups[_label(config)].append((steps, values, config.seed))
     return dict(groups)
+
+
+def _count(curves) -> str:
+    """``"3 seeds"``, or ``"2 runs, seeds 0, 0"`` when seeds repeat."""
+    seeds = [seed for *_, seed in curves]
+    if len(set(seeds)) == len(seeds):
+        return f"{len(seeds)} seed{'s' * (len(seeds) > 1)}"
+    return f"{len(seeds)} runs, seeds {', '.join(str(x) for x in sorted(seeds))}"
 
 
 def plot_runs(
@@ -45,7 +54,7 @@ def plot_runs(
     between the lowest and highest seed (interpolated on the union of evaluation steps).
 
     Returns:
-        The path of the written PNG.
+        The path of the written file (``.png`` is appended to an ``out`` without a suffix).
     """
     import matplotlib
 
@@ -55,15 +64,13 @@ def plot_runs(
     groups = group_runs(run_dirs, metric)
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for label, curves in sorted(groups.items()):
-        grid = np.unique(np.concatenate([s for s, _ in curves]))
-        lo = max(s[0] for s, _ in curves)
-        hi = min(s[-1] for s, _ in curves)
+        grid = np.unique(np.concatenate([s for s, _, _ in curves]))
+        lo = max(s[0] for s, _, _ in curves)
+        hi = min(s[-1] for s, _, _ in curves)
         grid = grid[(grid >= lo) & (grid <= hi)]
-        stacked = np.stack([np.interp(grid, s, v) for s, v in curves])
+        stacked = np.stack([np.interp(grid, s, v) for s, v, _ in curves])
         mean = stacked.mean(0)
-        (line,) = ax.plot(
-            grid, mean, label=f"{label} ({len(curves)} seed{'s' * (len(curves) > 1)})"
-        )
+        (line,) = ax.plot(grid, mean, label=f"{label} ({_count(curves)})")
         if len(curves) > 1:
             ax.fill_between(grid, stacked.min(0), stacked.max(0), color=line.get_color(), alpha=0.2)
     ax.set_xlabel("environment steps")
@@ -73,6 +80,8 @@ def plot_runs(
     ax.legend(fontsize=8)
     fig.tight_layout()
     out = Path(out)
+    if not out.suffix:
+        out = out.with_name(out.name + ".png")
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)

@@ -22,6 +22,7 @@ from torchrl.objectives import SoftUpdate
 from sdec_trl.envs import ControlEnv
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
+from sdec_trl.training.checkpoint import load_replay_buffer_state, replay_buffer_state
 from sdec_trl.training.components import make_features
 from sdec_trl.training.config import SACConfig
 from sdec_trl.training.trainer import Trainer
@@ -177,7 +178,7 @@ class SACTrainer(Trainer):
             "loss": self.loss.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "target_updater": self.target_updater.state_dict(),
-            "replay_buffer": self.replay_buffer.state_dict(),
+            "replay_buffer": replay_buffer_state(self.replay_buffer),
             **self.collection_state_dict(),
             "num_updates": self.num_updates,
             "update_credit": self._update_credit,
@@ -187,7 +188,7 @@ class SACTrainer(Trainer):
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.target_updater.load_state_dict(state["target_updater"])
-        self.replay_buffer.load_state_dict(state["replay_buffer"])
+        load_replay_buffer_state(self.replay_buffer, state["replay_buffer"])
         self.load_collection_state_dict(state)
         self.num_updates = int(state["num_updates"])
         self._update_credit = float(state["update_credit"])

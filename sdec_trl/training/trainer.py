@@ -11,6 +11,7 @@ non-finite loss) lives here once.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from pathlib import Path
@@ -19,16 +20,39 @@ from typing import Any
 import torch
 from torchrl.record.loggers import CSVLogger
 
+from sdec_trl.errors import NonFiniteError
 from sdec_trl.systems import SYSTEMS, ControlSystem, make_system
 from sdec_trl.training.config import TrainConfig
 from sdec_trl.training.evaluation import EvaluationResult, evaluate_policy
 from sdec_trl.training.run import LOG_NAME, RunDirectory
 
-__all__ = ["Trainer", "TrainingDivergedError"]
+__all__ = ["Trainer", "TrainingDivergedError", "resolve_device"]
 
 
-class TrainingDivergedError(RuntimeError):
-    """A loss became non-finite; the last good checkpoint is kept."""
+class TrainingDivergedError(NonFiniteError):
+    """Training met a non-finite value (a loss, a next state, a reward) and stopped; the last
+    good checkpoint is kept. The message names the frame, the phase (training or evaluation),
+    the offending function and the checkpoint."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """``torch.device(name)``, checked to be usable on this machine (one tiny allocation).
+
+    Raises:
+        ValueError: not a device name, or a device this build or machine does not have.
+    """
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(
+            f"device {name!r} is not a torch device ({err}); expected e.g. 'cpu' or 'cuda:0'."
+        ) from None
+    try:
+        torch.empty(1, device=device)
+    except Exception as err:  # AssertionError (a CPU build), RuntimeError (no such device)
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"device {name!r} cannot be used on this machine: {first}.") from None
+    return device
 
 
 class Trainer:
@@ -38,7 +62,8 @@ class Trainer:
         config (TrainConfig): the run's configuration.
         run_dir (str or Path): the run folder (created; refused if it holds another run).
         resume (bool, optional): continue the run in ``run_dir`` from its checkpoint.
-        overwrite (bool, optional): replace whatever ``run_dir`` holds.
+        overwrite (bool, optional): replace the sdec-trl run in ``run_dir`` (only the files a
+            run writes are removed; a folder that is not a run of this library is refused).
         progress (bool, optional): show a tqdm progress bar. Defaults to True.
         system (ControlSystem, optional): a user's system to train on instead of the built-in
             ``config.system`` (whose name it must carry); it brings its own noise, so
@@ -80,14 +105,14 @@ class Trainer:
                     "config.sigma = 0 and config.terminate = False."
                 )
         self.config = config
-        self.run, checkpoint = RunDirectory.prepare(
-            run_dir, config, resume=resume, overwrite=overwrite
-        )
         self.progress = progress
+        self.device = resolve_device(config.device)
+        # read-only until everything is built: a launch that fails leaves the folder as it was
+        self.run = RunDirectory(run_dir)
+        plan = self.run.plan(config, resume=resume, overwrite=overwrite)
         if config.threads is not None:
             torch.set_num_threads(config.threads)
         torch.manual_seed(config.seed)
-        self.device = torch.device(config.device)
         if system is None:
             options = {"terminate": True} if config.terminate else {}
             self.train_system = make_system(config.system, config.sigma, **options)
@@ -100,10 +125,16 @@ class Trainer:
         self.last_eval_frames = -1
         self.evaluations: list[dict[str, float]] = []
         self.build()
-        if checkpoint is not None:
-            self._restore(checkpoint)
-        else:
-            self.run.truncate_logs(-1)
+        if plan.checkpoint is not None:
+            self._restore(plan.checkpoint)
+            if config.total_steps < self.frames:
+                self.close()
+                raise ValueError(
+                    f"the run in {self.run.path} has trained {self.frames} frames already; "
+                    f"total_steps={config.total_steps} is below that. Resume with total_steps "
+                    f">= {self.frames} (--steps), or start a new run."
+                )
+        self.run.commit(config, plan, self.frames)
         self.logger = CSVLogger(LOG_NAME, log_dir=str(self.run.path))
 
     # ------------------------------------------------------------------ algorithm API
@@ -156,7 +187,6 @@ class Trainer:
             "evaluations": list(self.evaluations),
             "torch_rng": torch.get_rng_state(),
             "algo": self.algo_state_dict(),
-            "version": 1,
         }
 
     def _restore(self, state: dict[str, Any]) -> None:
@@ -167,7 +197,6 @@ class Trainer:
         self.evaluations = list(state["evaluations"])
         self.load_algo_state_dict(state["algo"])
         torch.set_rng_state(state["torch_rng"])
-        self.run.truncate_logs(self.frames)
 
     def save_checkpoint(self) -> Path:
         return self.run.save_checkpoint(self.state_dict())
@@ -184,7 +213,8 @@ class Trainer:
 
     def _evaluate_and_log(self) -> EvaluationResult:
         t0 = time.perf_counter()
-        result = self.evaluate()
+        with self._phase("evaluation"):
+            result = self.evaluate()
         self.eval_seconds += time.perf_counter() - t0
         self.last_eval_frames = self.frames
         record = {
@@ -227,7 +257,8 @@ class Trainer:
             while self.frames < cfg.total_steps:
                 before = self.frames
                 t0 = time.perf_counter()
-                metrics = self.train_round()
+                with self._phase("training"):
+                    metrics = self.train_round()
                 self.elapsed += time.perf_counter() - t0
                 for name, value in metrics.items():
                     self.logger.log_scalar(name, value, step=self.frames)
@@ -267,6 +298,7 @@ class Trainer:
             "eval_s": self.eval_seconds,
             "final_return_mean": last.get("mean", math.nan),
             "final_return_std": last.get("std", math.nan),
+            "updates": getattr(self, "num_updates", getattr(self, "iteration", None)),
             "evaluations": list(self.evaluations),
         }
 
@@ -276,6 +308,24 @@ class Trainer:
         if collector is not None and not collector.closed:
             collector.shutdown()
 
+    @contextlib.contextmanager
+    def _phase(self, phase: str):
+        """Turns a non-finite value met in ``phase`` into one TrainingDivergedError that names
+        the frame, the phase, the function and the kept checkpoint."""
+        frame = self.frames
+        try:
+            yield
+        except TrainingDivergedError:
+            raise
+        except NonFiniteError as err:
+            raise TrainingDivergedError(
+                f"non-finite value during {phase} after frame {frame} (the {err.function}): "
+                f"{err} Training stopped and {_kept(self.run)}.",
+                function=err.function,
+                phase=phase,
+                frame=frame,
+            ) from None
+
     @staticmethod
     def check_finite(
         losses: dict[str, torch.Tensor], what: str, frames: int, run: RunDirectory
@@ -284,12 +334,17 @@ class Trainer:
         total = sum(v.detach() for v in losses.values())
         if not bool(torch.isfinite(total)):
             values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in losses.items())
-            kept = (
-                f"the last good checkpoint is kept at {run.checkpoint_path}"
-                if run.checkpoint_path.exists()
-                else "no checkpoint had been written yet"
-            )
             raise TrainingDivergedError(
-                f"non-finite loss at {what}, frame {frames} ({values}); training stopped and "
-                f"{kept}. Lower the learning rates, the feature scale or kernel_alpha."
+                f"non-finite loss at {what}, frame {frames}, during training ({values}); "
+                f"training stopped and {_kept(run)}. Lower the learning rates, the feature "
+                "scale or kernel_alpha.",
+                function="loss",
+                phase="training",
+                frame=frames,
             )
+
+
+def _kept(run: RunDirectory) -> str:
+    if run.checkpoint_path.exists():
+        return f"the last good checkpoint is kept at {run.checkpoint_path}"
+    return "no checkpoint had been written yet"
