@@ -539,6 +539,7 @@ def test_every_controller_runs_in_a_collector_and_the_evaluation_protocol(name):
     options = {"lqr": {}, "energy": {}}
     options["ilqr"] = {"horizon": 20, "max_iter": 2, "initial_guess": "target"}
     options["ilqr-mpc"] = {"horizon": 5, "iterations": 1, "initial_iterations": 2}
+    options["cem-mpc"] = {"horizon": 5, "samples": 8, "iterations": 1, "elites": 2}
     policy = make_controller(name, pendubot, **options[name])
     collector = Collector(
         make_env(pendubot, num_envs=3, seed=0),
@@ -560,7 +561,8 @@ def test_every_controller_runs_in_a_collector_and_the_evaluation_protocol(name):
 def test_unknown_controller_and_options_are_clear_errors():
     pendulum = make_system("pendulum")
     with pytest.raises(
-        ValueError, match=r"unknown controller 'pid'.*'energy', 'ilqr', 'ilqr-mpc', 'lqr'"
+        ValueError,
+        match=r"unknown controller 'pid'.*'cem-mpc', 'energy', 'ilqr', 'ilqr-mpc', 'lqr'",
     ):
         make_controller("pid", pendulum)
     with pytest.raises(ValueError, match=r"unknown option\(s\) \['horizn'\] for controller 'ilqr'"):
@@ -665,3 +667,54 @@ def test_mpc_beats_open_loop_under_noise(name):
     mpc = evaluate_policy(make_controller("ilqr-mpc", system), system, num_episodes=10)
     open_loop = evaluate_policy(make_controller("ilqr", system), system, num_episodes=10)
     assert mpc.mean > open_loop.mean
+
+
+# ---------------------------------------------------------------------- sampling-based MPC
+def test_cem_returns_are_the_envs_undiscounted_returns_with_termination():
+    from sdec_trl.baselines import CrossEntropyMPC
+
+    cartpole = make_system("cartpole")  # leaving the track: -1000 once, then the episode ends
+    env = make_env(cartpole, num_envs=4, seed=3)
+    td = env.reset()
+    actions = torch.linspace(-1, 1, 4)[:, None, None].expand(4, 190, 1).contiguous()
+    start, total, alive = td["state"].clone(), torch.zeros(4), torch.ones(4, dtype=torch.bool)
+    for t in range(190):
+        td["action"] = actions[:, t]
+        nxt = env.step(td)["next"]
+        total += nxt["reward"][:, 0] * alive
+        alive &= ~nxt["done"][:, 0]
+        td = nxt
+    assert not bool(alive[[0, 3]].any())  # full force either way reaches the track's end
+    mpc = CrossEntropyMPC(cartpole)
+    torch.testing.assert_close(mpc.returns(start, actions), total, rtol=1e-5, atol=1e-3)
+
+
+def test_cem_mpc_stays_in_the_box_and_swings_the_pendulum_up():
+    pendulum = make_system("pendulum")
+    policy = make_controller(
+        "cem-mpc", pendulum, horizon=30, samples=64, iterations=3, elites=8, seed=1
+    )
+    env = make_env(pendulum, num_envs=6, seed=0)
+    with torch.no_grad():
+        rollout = env.rollout(200, policy)
+    assert bool((rollout["action"].abs() <= 2.0).all())
+    final = rollout["next", "state"][:, -20:]
+    upright = torch.remainder(final[..., 0] + math.pi, 2 * math.pi) - math.pi
+    assert upright.abs().max() < 0.2  # every episode ends balanced near theta = 0
+    zero = TensorDictModule(
+        lambda s: torch.zeros(*s.shape[:-1], 1), in_keys=["state"], out_keys=["action"]
+    )
+    fresh = make_controller("cem-mpc", pendulum, horizon=30, samples=64, iterations=3, elites=8)
+    assert evaluate_policy(fresh, pendulum, num_episodes=6).mean > (
+        evaluate_policy(zero, pendulum, num_episodes=6).mean + 500
+    )
+
+
+def test_cem_mpc_bad_options():
+    pendulum = make_system("pendulum")
+    with pytest.raises(ValueError, match=r"elites \(9\) must not exceed samples \(8\)"):
+        make_controller("cem-mpc", pendulum, samples=8, elites=9)
+    with pytest.raises(ValueError, match=r"momentum must lie in \[0, 1\)"):
+        make_controller("cem-mpc", pendulum, momentum=1.0)
+    with pytest.raises(ValueError, match="horizon must be an integer >= 1"):
+        make_controller("cem-mpc", pendulum, horizon=0)

@@ -15,6 +15,9 @@ ilqr-mpc   receding-horizon iLQR with warm starts and the LQR cost-to-go as term
            (:class:`~sdec_trl.baselines.mpc.RecedingHorizonILQR`)
 energy     energy-based swing-up / balance with an LQR catch (pendulum, cart-pole, pendubot), a
            PD hover controller (quadrotor) (:mod:`~sdec_trl.baselines.energy`)
+cem-mpc    receding-horizon cross-entropy-method MPC on the true model
+           (:class:`~sdec_trl.baselines.sampling_mpc.CrossEntropyMPC`): the near-optimal
+           reference, for any system, at a large sampling budget
 ========== ==================================================================================
 
 The defaults per built-in system (:data:`DEFAULT_OPTIONS`) are chosen so that an evaluation of
@@ -45,6 +48,7 @@ from sdec_trl.baselines.lqr import (
     solve_dare,
 )
 from sdec_trl.baselines.mpc import OpenLoopILQR, RecedingHorizonILQR
+from sdec_trl.baselines.sampling_mpc import CrossEntropyMPC
 from sdec_trl.systems import ControlSystem
 
 __all__ = [
@@ -53,6 +57,7 @@ __all__ = [
     "ILQR",
     "CartPoleEnergyControl",
     "CatchSwitch",
+    "CrossEntropyMPC",
     "ILQRSolution",
     "LQRFeedback",
     "LinearQuadraticModel",
@@ -306,12 +311,41 @@ def _make_energy(
     return TensorDictModule(switch, in_keys=["state"], out_keys=["action"])
 
 
+def _make_cem_mpc(
+    system: ControlSystem,
+    *,
+    horizon: int = 50,
+    samples: int = 256,
+    iterations: int = 4,
+    elites: int = 32,
+    init_std: float = 0.5,
+    min_std: float = 0.02,
+    momentum: float = 0.1,
+    noise_correlation: float = 0.5,
+    seed: int = 0,
+) -> TensorDictModule:
+    module = CrossEntropyMPC(
+        system,
+        horizon=horizon,
+        samples=samples,
+        iterations=iterations,
+        elites=elites,
+        init_std=init_std,
+        min_std=min_std,
+        momentum=momentum,
+        noise_correlation=noise_correlation,
+        seed=seed,
+    )
+    return TensorDictModule(module, in_keys=["state", "episode_step"], out_keys=["action"])
+
+
 #: The registry of controllers: name -> factory ``(system, **options) -> TensorDictModule``.
 CONTROLLERS: dict[str, Callable[..., TensorDictModule]] = {
     "lqr": _make_lqr,
     "ilqr": _make_ilqr,
     "ilqr-mpc": _make_ilqr_mpc,
     "energy": _make_energy,
+    "cem-mpc": _make_cem_mpc,
 }
 
 

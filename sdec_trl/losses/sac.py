@@ -227,6 +227,7 @@ class SpectralSACLoss(SACLoss):
         ).min(0)[0]
         loss_actor = (alpha * log_prob_pi - q_pi).mean()
         loss_alpha = self._alpha_loss(log_prob_pi.detach()).mean()
+        q_detached = q.detach()
         return TensorDict(
             {
                 "loss_actor": loss_actor,
@@ -234,6 +235,10 @@ class SpectralSACLoss(SACLoss):
                 "loss_alpha": loss_alpha,
                 "alpha": alpha,
                 "entropy": -log_prob_pi.detach().mean(),
+                # what the critic sees (diagnostics, no gradient): its scale and its fit
+                "q_mean": q_detached.mean(),
+                "target_mean": target.mean(),
+                "td_error_rms": (q_detached - target).pow(2).mean().sqrt(),
             },
             batch_size=[],
         )

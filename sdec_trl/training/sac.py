@@ -171,6 +171,11 @@ class SACTrainer(Trainer):
         self.collector.update_policy_weights_()
         metrics = {f"train/{k}": float(v) for k, v in zip(_TERMS, terms.mean(0))}
         metrics["train/updates"] = float(self.num_updates)
+        metrics["train/reward_mean"] = float(samples[-1].get(("next", "reward")).mean())
+        if self.config.features != "mlp":
+            last = samples[-1]
+            coverage = self.critic.module.features.coverage(last.get("state"), last.get("action"))
+            metrics.update({f"diag/{k}": v for k, v in coverage.items()})
         return metrics
 
     def algo_state_dict(self) -> dict[str, Any]:
@@ -194,7 +199,16 @@ class SACTrainer(Trainer):
         self._update_credit = float(state["update_credit"])
 
 
-_TERMS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+_TERMS = (
+    "loss_actor",
+    "loss_qvalue",
+    "loss_alpha",
+    "alpha",
+    "entropy",
+    "q_mean",
+    "target_mean",
+    "td_error_rms",
+)
 
 
 def _trainable(params) -> list[torch.nn.Parameter]:

@@ -194,6 +194,10 @@ class NystromFeatures(SpectralFeatures):
             )
         return low + (high - low) * torch.rand(num_landmarks, d, generator=gen, dtype=torch.float64)
 
+    def coverage_box(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bounding box of the landmarks: outside it the kernel features decay to zero."""
+        return self.landmarks.amin(0), self.landmarks.amax(0)
+
     def gram(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The exact kernel ``k_alpha(x_i, y_j)`` this truncation approximates."""
         return k_alpha(x, y, self.alpha, self.bandwidth)

@@ -114,6 +114,39 @@ class SpectralFeatures(Transform):
         z = self.system.observe(self.system.dynamics(state, action))
         return self.feature_map(z), self.system.reward(state, action)
 
+    def coverage_box(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The box of ``z`` the features are built for (Nystrom: the landmarks' box), if any."""
+        if self.system.observation_low is None:
+            return None
+        return self.system.observation_low, self.system.observation_high
+
+    @torch.no_grad()
+    def coverage(self, state: torch.Tensor, action: torch.Tensor) -> dict[str, float]:
+        """Where the points ``z = obs(f(s, a))`` of a batch fall for these features.
+
+        Returns:
+            ``outside_box``: the fraction of points outside :meth:`coverage_box` (NaN without
+            one); ``z_std_min`` / ``z_std_max``: the smallest and largest per-coordinate
+            standard deviation of ``z`` in bandwidths (a coordinate far below one is invisible
+            to the kernel, one far above it is aliased); ``feature_rms``: ``|psi| / sqrt(m)``.
+        """
+        z = self.system.observe(self.system.dynamics(state, action)).to(torch.float64)
+        flat = z.reshape(-1, z.shape[-1])
+        box = self.coverage_box()
+        outside = float("nan")
+        if box is not None:
+            low, high = (b.to(flat) for b in box)
+            outside = float(((flat < low) | (flat > high)).any(-1).to(torch.float64).mean())
+        std = flat.std(0, unbiased=False) / self.bandwidth if flat.shape[0] > 1 else flat[0] * 0
+        psi = self.feature_map(z.to(self._feature_dtype()))
+        rms = psi.to(torch.float64).pow(2).mean(-1).sqrt().mean()
+        return {
+            "outside_box": outside,
+            "z_std_min": float(std.min()),
+            "z_std_max": float(std.max()),
+            "feature_rms": float(rms),
+        }
+
     def phi(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The transform's output for ``(state, action)``: ``[psi, r]`` or ``psi``."""
         psi, reward = self.embed(state, action)
