@@ -8,7 +8,6 @@ copy in float64 and exposes float32 ``Box`` observation and action spaces.
 from __future__ import annotations
 
 import math
-
 from typing import ClassVar
 
 import gymnasium as gym
