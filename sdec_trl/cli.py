@@ -31,6 +31,7 @@ __all__ = ["build_parser", "main"]
 # flags with a name of their own (the rest are --field-name of the config dataclass)
 _ALIASES = {"total_steps": "--steps", "warmup_steps": "--warmup", "updates_per_step": "--utd"}
 _OPTIONAL_INT = {"num_landmarks", "threads"}
+_OPTIONAL_FLOATS = {"bandwidth_scales"}
 
 
 def _algorithms() -> dict:
@@ -56,6 +57,8 @@ def _add_config_arguments(parser: argparse.ArgumentParser, config_classes) -> No
                 kwargs.update(nargs="+", type=int)
             elif f.name in _OPTIONAL_INT:
                 kwargs["type"] = int
+            elif f.name in _OPTIONAL_FLOATS:
+                kwargs.update(nargs="+", type=float)
             else:
                 kwargs["type"] = type(default)
             kwargs["help"] = "default: " + _defaults_help(f.name, config_classes)
@@ -94,7 +97,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     )
     if other:
         raise ValueError(f"options {other} do not apply to --algo {args.algo}.")
-    config = config_cls(**given)
+    from sdec_trl.training.recipes import make_config
+
+    config = make_config(args.algo, **given)
     out = args.out or _default_run_dir(config)
     trainer = trainer_cls(
         config, out, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
@@ -271,6 +276,10 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in the help, the epilog (the recipe table) as written."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``sdec-trl``."""
     parser = argparse.ArgumentParser(
@@ -279,10 +288,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
+    from sdec_trl.training.recipes import recipes_help
+
     p = sub.add_parser(
         "train",
         help="train SDEC-SAC (or the MLP-critic SAC baseline)",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
+        description="Train on a system with its per-system recipe; any flag overrides it.",
+        epilog=recipes_help(),
     )
     p.add_argument("--algo", default="sac", choices=sorted(_algorithms()))
     p.add_argument("--out", default=None, help="run folder (default: runs/<algo>_<features>_...)")

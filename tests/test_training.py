@@ -220,3 +220,37 @@ def test_cli_train_eval_plot_end_to_end(tmp_path, capsys):
     assert "unknown features 'kernel'" in capsys.readouterr().err
     assert main(["eval", str(tmp_path / "nothing")]) == 2
     assert "not a run folder" in capsys.readouterr().err
+
+
+def test_bandwidth_scales_reach_the_features_and_are_checked(tmp_path):
+    trainer = SACTrainer(
+        tiny(bandwidth_scales=(1.0, 1.0, 8.0), total_steps=400), tmp_path / "run", progress=False
+    )
+    features = trainer.critic.module.features
+    torch.testing.assert_close(
+        features.coordinate_scale, torch.tensor([1.0, 1.0, 8.0], dtype=torch.float64)
+    )
+    trainer.close()
+    with pytest.raises(ValueError, match="coordinate_scale must be 3 positive finite numbers"):
+        SACTrainer(tiny(bandwidth_scales=(1.0, 2.0)), tmp_path / "bad", progress=False)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="bandwidth_scales must be positive finite numbers"):
+        SACConfig(bandwidth_scales=(1.0, -2.0, 1.0))
+
+
+def test_recipes_apply_before_the_flags(monkeypatch):
+    from sdec_trl.training import recipes
+
+    monkeypatch.setitem(
+        recipes.RECIPES["sac"],
+        "pendubot",
+        {"*": {"num_features": 1024, "batch_size": 512}, "nystrom": {"num_features": 2048}},
+    )
+    assert recipes.make_config("sac", system="pendubot").num_features == 1024
+    assert recipes.make_config("sac", system="pendubot", features="nystrom").num_features == 2048
+    config = recipes.make_config("sac", system="pendubot", batch_size=64)
+    assert (config.batch_size, config.num_features) == (64, 1024)
+    assert SACConfig(system="pendubot").num_features == 512  # the dataclass alone: no recipe
+    assert "sac pendubot nystrom: num_features=2048" in recipes.recipes_help()
+    with pytest.raises(ValueError, match=r"unknown setting\(s\) \['num_featurs'\]"):
+        recipes.make_config("sac", num_featurs=3)

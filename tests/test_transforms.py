@@ -406,3 +406,59 @@ def test_features_of_another_system_are_refused():
         feats.phi(torch.zeros(3, 4), torch.zeros(3, 1))
     with pytest.raises(ValueError, match=r"z must have width obs_dim = 3"):
         feats.feature_map(torch.zeros(3, 5))
+
+
+# ---------------------------------------------------------------------- per-coordinate bandwidths
+def _ard_kernel(x, y, bandwidth, scale):
+    d = (x[:, None, :] - y[None, :, :]) / (bandwidth * scale)
+    return torch.exp(-0.5 * (d**2).sum(-1))
+
+
+def test_coordinate_scale_gives_the_ard_kernel_for_random_features():
+    system = plane_system()
+    scale = torch.tensor([0.5, 3.0], dtype=torch.float64)
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(300, 2, generator=gen, dtype=torch.float64) * scale
+    y = x + 0.7 * torch.randn(300, 2, generator=gen, dtype=torch.float64) * scale
+    exact = _ard_kernel(x, y, 1.2, scale).diagonal()
+    errs = {}
+    for m in (256, 4096):
+        rff = RandomFourierFeatures(
+            system, m, bandwidth=1.2, coordinate_scale=scale, seed=3, dtype=torch.float64
+        )
+        approx = (2.0 / m) * (rff.feature_map(x) * rff.feature_map(y)).sum(-1)
+        errs[m] = float(((approx - exact) ** 2).mean().sqrt())
+    assert errs[4096] < 1.5 / math.sqrt(4096)
+    assert errs[256] > 2 * errs[4096]  # the Monte-Carlo error shrinks like m^-1/2
+    # the isotropic kernel would be far off: the scale matters
+    assert float((exact - _ard_kernel(x, y, 1.2, torch.ones(2)).diagonal()).abs().mean()) > 0.1
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.4])
+def test_coordinate_scale_features_equal_unscaled_features_of_z_over_c(alpha):
+    system = plane_system()
+    scale = [0.5, 2.0]
+    z = torch.randn(50, 2, dtype=torch.float64)
+    c = torch.tensor(scale, dtype=torch.float64)
+    kw = dict(bandwidth=0.7, alpha=alpha, seed=5, dtype=torch.float64)
+    scaled = RandomFourierFeatures(system, 64, coordinate_scale=scale, **kw)
+    plain = RandomFourierFeatures(system, 64, **kw)
+    torch.testing.assert_close(scaled.feature_map(z), plain.feature_map(z / c))
+    nys = NystromFeatures(system, 40, num_landmarks=60, coordinate_scale=scale, **kw)
+    ref = NystromFeatures(system, 40, landmarks=nys.landmarks / c, **kw)
+    torch.testing.assert_close(nys.feature_map(z), ref.feature_map(z / c), rtol=1e-6, atol=1e-8)
+
+
+def test_nystrom_with_coordinate_scale_is_exact_on_the_landmarks():
+    scale = torch.tensor([0.5, 2.0], dtype=torch.float64)
+    nys = NystromFeatures(plane_system(), 100, num_landmarks=100, bandwidth=0.3,
+                          coordinate_scale=scale, seed=0, dtype=torch.float64)  # fmt: skip
+    x = nys.landmarks
+    phi = nys.kernel_features(x)
+    torch.testing.assert_close(phi @ phi.T, _ard_kernel(x, x, 0.3, scale), atol=1e-8, rtol=0)
+
+
+@pytest.mark.parametrize("scale", [[1.0], [1.0, 0.0], [1.0, float("inf")], "wide"])
+def test_bad_coordinate_scale_is_refused(scale):
+    with pytest.raises(ValueError, match="coordinate_scale must be 2 positive finite numbers"):
+        RandomFourierFeatures(plane_system(), 8, coordinate_scale=scale)

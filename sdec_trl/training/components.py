@@ -17,7 +17,12 @@ def make_features(config, system):
     """
     if config.features not in ("rff", "nystrom"):
         raise ValueError(f"features must be 'rff' or 'nystrom' here, got {config.features!r}.")
-    common = {"bandwidth": config.bandwidth, "alpha": config.kernel_alpha, "seed": config.seed + 1}
+    common = {
+        "bandwidth": config.bandwidth,
+        "alpha": config.kernel_alpha,
+        "coordinate_scale": config.bandwidth_scales,
+        "seed": config.seed + 1,
+    }
     if config.features == "rff":
         return RandomFourierFeatures(system, config.num_features, **common)
     with warnings.catch_warnings(record=True) as caught:

@@ -43,6 +43,21 @@ def _check_features(config) -> None:
                 f"({config.num_features})."
             )
     _positive_float("bandwidth", config.bandwidth)
+    if config.bandwidth_scales is not None:
+        scales = config.bandwidth_scales
+        if (
+            not isinstance(scales, (tuple, list))
+            or not scales
+            or not all(
+                isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and c > 0
+                for c in scales
+            )
+        ):
+            raise ValueError(
+                f"bandwidth_scales must be positive finite numbers, one per coordinate of "
+                f"obs(f(s, a)), got {scales!r}."
+            )
+        config.bandwidth_scales = tuple(float(c) for c in scales)
     if not 0.0 <= config.kernel_alpha < 1.0:
         raise ValueError(f"kernel_alpha must lie in [0, 1), got {config.kernel_alpha!r}.")
 
@@ -159,6 +174,8 @@ class SACConfig(TrainConfig):
         num_features: spectral features ``m``.
         num_landmarks: Nystrom landmarks (default: ``num_features``, the authors' choice).
         bandwidth: kernel bandwidth.
+        bandwidth_scales: per-coordinate multipliers of the bandwidth, one per coordinate of
+            ``obs(f(s, a))`` (``None``: one bandwidth for all).
         kernel_alpha: the factorisation scale ``alpha`` of the features, in ``[0, 1)``.
         normalize: the authors' LayerNorm normalisation of the features.
         feature_scale: fixed multiplier of the (normalised) features.
@@ -190,6 +207,7 @@ class SACConfig(TrainConfig):
     num_features: int = 512
     num_landmarks: int | None = None
     bandwidth: float = 1.0
+    bandwidth_scales: tuple[float, ...] | None = None
     kernel_alpha: float = 0.0
     normalize: bool = True
     feature_scale: float = 10.0
@@ -289,7 +307,8 @@ class NPGConfig(TrainConfig):
 
     Attributes:
         features: ``rff`` or ``nystrom``.
-        num_features, num_landmarks, bandwidth, kernel_alpha: the spectral features.
+        num_features, num_landmarks, bandwidth, bandwidth_scales, kernel_alpha: the spectral
+            features (see :class:`SACConfig`).
         action_resolution: grid points per action dimension of the candidate actions.
         step_size: the NPG step ``eta``.
         lspe_iterations: ``T`` of Algorithm 1.
@@ -311,6 +330,7 @@ class NPGConfig(TrainConfig):
     num_features: int = 512
     num_landmarks: int | None = None
     bandwidth: float = 1.0
+    bandwidth_scales: tuple[float, ...] | None = None
     kernel_alpha: float = 0.0
     action_resolution: int = 21
     step_size: float = 0.05

@@ -26,6 +26,7 @@ Tensor = torch.Tensor
 __all__ = [
     "check_alpha",
     "check_bandwidth",
+    "check_coordinate_scale",
     "feature_scale",
     "gaussian_kernel",
     "k_alpha",
@@ -55,6 +56,24 @@ def check_bandwidth(bandwidth) -> float:
     ):
         raise ValueError(f"bandwidth must be a positive finite number, got {bandwidth!r}.")
     return float(bandwidth)
+
+
+def check_coordinate_scale(scale, dim: int) -> Tensor | None:
+    """Validates per-coordinate bandwidth multipliers: ``None`` or ``dim`` positive finite numbers."""
+    if scale is None:
+        return None
+    try:
+        values = torch.as_tensor(scale, dtype=torch.float64).reshape(-1)
+    except (TypeError, ValueError, RuntimeError):
+        values = None
+    if values is None or values.numel() != dim or not bool(
+        (torch.isfinite(values) & (values > 0)).all()
+    ):
+        raise ValueError(
+            f"coordinate_scale must be {dim} positive finite numbers (one per coordinate of "
+            f"obs(f(s, a))), got {scale!r}."
+        )
+    return values
 
 
 def needs_graph(*tensors: Tensor) -> bool:

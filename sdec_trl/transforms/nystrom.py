@@ -45,6 +45,9 @@ class NystromFeatures(SpectralFeatures):
             ``landmarks`` is given).
         bandwidth (float, optional): the kernel bandwidth. Defaults to 1.0.
         alpha (float, optional): the factorisation scale in ``[0, 1)``. Defaults to 0.0.
+        coordinate_scale (sequence of float, optional): per-coordinate bandwidth multipliers
+            (see :class:`SpectralFeatures`); landmarks stay in observation coordinates.
+            Defaults to ``None``.
         landmarks (Tensor, optional): ``[n, obs_dim]`` landmarks given by the user (e.g.
             observations from a replay buffer); overrides the distribution.
         landmark_distribution (str, optional): ``"box"`` (uniform in ``box``, the authors'
@@ -83,6 +86,7 @@ class NystromFeatures(SpectralFeatures):
         num_landmarks: int | None = None,
         bandwidth: float = 1.0,
         alpha: float = 0.0,
+        coordinate_scale=None,
         landmarks: torch.Tensor | None = None,
         landmark_distribution: str = "box",
         box=None,
@@ -99,6 +103,7 @@ class NystromFeatures(SpectralFeatures):
             num_features,
             bandwidth=bandwidth,
             alpha=alpha,
+            coordinate_scale=coordinate_scale,
             seed=seed,
             in_keys=in_keys,
             out_keys=out_keys,
@@ -118,7 +123,7 @@ class NystromFeatures(SpectralFeatures):
             raise ValueError(f"eigenvalue_floor must lie in [0, 1), got {eigenvalue_floor!r}.")
         self.num_landmarks = n
         self.landmark_distribution = "given" if landmarks is not None else landmark_distribution
-        gram = k_alpha(x, x, self.alpha, self.bandwidth)
+        gram = self.gram(x, x)
         eigvals, eigvecs = top_eigenpairs(gram, num_features, method=eigensolver, generator=gen)
         floor = eigenvalue_floor * float(eigvals[0])
         self.num_floored = int((eigvals < floor).sum())
@@ -166,7 +171,10 @@ class NystromFeatures(SpectralFeatures):
                     "landmark_distribution='p_alpha' needs alpha in (0, 1): p_alpha has standard "
                     "deviation bandwidth / alpha."
                 )
-            return sample_p_alpha(num_landmarks, d, self.alpha, self.bandwidth, gen)
+            x = sample_p_alpha(num_landmarks, d, self.alpha, self.bandwidth, gen)
+            if self.coordinate_scale is not None:  # drawn in z / c, returned in z
+                x = x * self.coordinate_scale
+            return x
         if distribution != "box":
             raise ValueError(
                 f"landmark_distribution must be one of {_LANDMARK_DISTRIBUTIONS}, got {distribution!r}."
@@ -200,7 +208,7 @@ class NystromFeatures(SpectralFeatures):
 
     def gram(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The exact kernel ``k_alpha(x_i, y_j)`` this truncation approximates."""
-        return k_alpha(x, y, self.alpha, self.bandwidth)
+        return k_alpha(self.standardize(x), self.standardize(y), self.alpha, self.bandwidth)
 
     def kernel_features(self, x: torch.Tensor) -> torch.Tensor:
         """``varphi(x) = Lambda^{-1/2} U^T k_alpha(X, x)``: ``varphi(x)^T varphi(y) ~ k_alpha(x, y)``."""
@@ -211,11 +219,12 @@ class NystromFeatures(SpectralFeatures):
         landmarks, projection = self.landmarks, self.projection
         if x.dtype != landmarks.dtype:
             x = x.to(landmarks.dtype)
-        return k_alpha(x, landmarks, self.alpha, self.bandwidth) @ projection
+        return self.gram(x, landmarks) @ projection
 
     def feature_map(self, z: torch.Tensor) -> torch.Tensor:
         """``psi_nys(z)`` of eq. ``alg_phi_nystrom_defn``: ``[*B, obs_dim] -> [*B, m]``."""
         if self.alpha == 0.0:
             return self.kernel_features(z)
         psi = self.kernel_features(z * (1.0 / (1.0 - self.alpha**2)))
-        return psi * feature_scale(z.to(psi.dtype), self.alpha, self.bandwidth).unsqueeze(-1)
+        scale = feature_scale(self.standardize(z.to(psi.dtype)), self.alpha, self.bandwidth)
+        return psi * scale.unsqueeze(-1)

@@ -43,6 +43,8 @@ class RandomFourierFeatures(SpectralFeatures):
         num_features (int): the number ``m`` of random features.
         bandwidth (float, optional): the kernel bandwidth. Defaults to 1.0.
         alpha (float, optional): the factorisation scale in ``[0, 1)``. Defaults to 0.0.
+        coordinate_scale (sequence of float, optional): per-coordinate bandwidth multipliers
+            (see :class:`SpectralFeatures`). Defaults to ``None``.
         seed (int, optional): seed of the draws; from the global torch generator if ``None``.
         dtype (torch.dtype, optional): dtype of the buffers and features. Defaults to float32.
         in_keys, out_keys, append_reward: see :class:`SpectralFeatures`.
@@ -69,6 +71,7 @@ class RandomFourierFeatures(SpectralFeatures):
         *,
         bandwidth: float = 1.0,
         alpha: float = 0.0,
+        coordinate_scale=None,
         seed: int | None = None,
         dtype: torch.dtype = torch.float32,
         in_keys=None,
@@ -80,6 +83,7 @@ class RandomFourierFeatures(SpectralFeatures):
             num_features,
             bandwidth=bandwidth,
             alpha=alpha,
+            coordinate_scale=coordinate_scale,
             seed=seed,
             in_keys=in_keys,
             out_keys=out_keys,
@@ -88,6 +92,8 @@ class RandomFourierFeatures(SpectralFeatures):
         gen = self._generator()
         omega = torch.randn(self.obs_dim, num_features, generator=gen, dtype=torch.float64)
         phase = torch.rand(num_features, generator=gen, dtype=torch.float64) * (2 * math.pi)
+        if self.coordinate_scale is not None:  # omega_k ~ N(0, (bandwidth c_k)^-2)
+            omega = omega / self.coordinate_scale[:, None]
         self.register_buffer("omega", (omega / self.bandwidth).to(dtype))
         self.register_buffer("phase", phase.to(dtype))
 
@@ -119,4 +125,4 @@ class RandomFourierFeatures(SpectralFeatures):
         """``psi`` times the Bochner scale ``g_alpha(z) / alpha^d`` (none for ``alpha = 0``)."""
         if self.alpha == 0.0:
             return psi
-        return psi * feature_scale(z, self.alpha, self.bandwidth).unsqueeze(-1)
+        return psi * feature_scale(self.standardize(z), self.alpha, self.bandwidth).unsqueeze(-1)

@@ -16,7 +16,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from sdec_trl.systems import ControlSystem
-from sdec_trl.transforms.kernels import check_alpha, check_bandwidth
+from sdec_trl.transforms.kernels import check_alpha, check_bandwidth, check_coordinate_scale
 
 __all__ = ["SpectralFeatures"]
 
@@ -41,6 +41,15 @@ class SpectralFeatures(Transform):
         num_features (int): the number ``m`` of features ``psi``.
         bandwidth (float): the kernel bandwidth (the ``sigma`` of the lemmas).
         alpha (float): the factorisation scale, in ``[0, 1)``.
+        coordinate_scale (sequence of float, optional): per-coordinate multipliers ``c`` of the
+            bandwidth (``obs_dim`` positive numbers): the kernel becomes
+            ``exp(-sum_k (x_k - y_k)^2 / (2 bandwidth^2 c_k^2))``, the Gaussian transition
+            kernel of a noise with a diagonal covariance (Lemma 1 holds after the change of
+            variables ``z -> z / c``). The maths of the truncations then runs on ``z / c``.
+            Observations of different physical scales (angles as cos/sin next to velocities
+            of 10 rad/s, or positions of 0.1 m) otherwise share one length: a coordinate far
+            below the bandwidth is invisible to the features, one far above it is aliased.
+            Defaults to ``None`` (all ones).
         seed (int, optional): seed of the random draws; from the global torch generator if
             ``None``.
         in_keys (list of NestedKey, optional): the state and action keys. Defaults to
@@ -57,6 +66,7 @@ class SpectralFeatures(Transform):
         *,
         bandwidth: float,
         alpha: float,
+        coordinate_scale=None,
         seed: int | None = None,
         in_keys=None,
         out_keys=None,
@@ -81,9 +91,19 @@ class SpectralFeatures(Transform):
         self.bandwidth = check_bandwidth(bandwidth)
         self.append_reward = bool(append_reward)
         self.obs_dim = system.obs_dim
+        self.register_buffer(
+            "coordinate_scale", check_coordinate_scale(coordinate_scale, self.obs_dim)
+        )
         if seed is None:  # reproducible under torch.manual_seed
             seed = int(torch.randint(2**62, ()).item())
         self.seed = int(seed)
+
+    def standardize(self, z: torch.Tensor) -> torch.Tensor:
+        """``z / c``: the coordinates the kernel maths runs on (``z`` itself without a
+        ``coordinate_scale``)."""
+        if self.coordinate_scale is None:
+            return z
+        return z / self.coordinate_scale.to(z.dtype)
 
     def _generator(self) -> torch.Generator:
         """A fresh CPU generator seeded with ``seed``: the source of every random draw."""
@@ -137,7 +157,8 @@ class SpectralFeatures(Transform):
         if box is not None:
             low, high = (b.to(flat) for b in box)
             outside = float(((flat < low) | (flat > high)).any(-1).to(torch.float64).mean())
-        std = flat.std(0, unbiased=False) / self.bandwidth if flat.shape[0] > 1 else flat[0] * 0
+        scaled = self.standardize(flat)
+        std = scaled.std(0, unbiased=False) / self.bandwidth if flat.shape[0] > 1 else flat[0] * 0
         psi = self.feature_map(z.to(self._feature_dtype()))
         rms = psi.to(torch.float64).pow(2).mean(-1).sqrt().mean()
         return {

@@ -1,0 +1,80 @@
+"""Per-system recipes: the settings measured to work on each built-in system, in one table.
+
+A config built by :func:`make_config` (what ``sdec-trl train`` does) takes, in this order, the
+dataclass defaults (measured on the pendulum), then the recipe of its system for the algorithm
+and the feature kind, then whatever the caller passes: every flag still overrides. The run's
+``config.json`` stores the values that were used; ``sdec-trl train --help`` prints the table.
+A plain ``SACConfig(system=...)`` is the dataclass defaults alone, with no recipe.
+
+Each entry of :data:`RECIPES` maps ``algo -> system -> kind -> {field: value}``, where ``kind`` is
+a feature kind (``rff``, ``nystrom``, ``mlp``) or ``"*"`` for every kind (the kind's own entry
+wins over ``"*"``). Why each value is what it is, with the runs that measured it, is in
+benchmarks/RESULTS.md ("Per-system recipes").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from sdec_trl.training.config import _CONFIGS, TrainConfig
+
+__all__ = ["RECIPES", "make_config", "recipe", "recipes_help"]
+
+#: ``algo -> system -> feature kind (or "*") -> settings``.
+RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
+    "sac": {
+        "pendulum": {"*": {}},
+    },
+    "npg": {
+        "pendulum": {"*": {}},
+    },
+}
+
+
+def recipe(algo: str, system: str, features: str | None = None) -> dict[str, Any]:
+    """The recipe settings of ``system`` for ``algo`` and the feature kind (``{}`` if none)."""
+    table = RECIPES.get(algo, {}).get(system, {})
+    out = dict(table.get("*", {}))
+    if features is not None:
+        out.update(table.get(features, {}))
+    return out
+
+
+def make_config(algo: str = "sac", **settings) -> TrainConfig:
+    """A config of ``algo``: the defaults, the system's recipe, then ``settings``.
+
+    Args:
+        algo: ``"sac"`` or ``"npg"``.
+        **settings: config fields (``system``, ``features``, ``sigma``, ...); they override the
+            recipe.
+
+    Examples:
+        >>> from sdec_trl.training.recipes import make_config
+        >>> make_config("sac", system="pendulum", sigma=1.0).num_features
+        512
+        >>> make_config("sac", system="pendulum", num_features=64).num_features
+        64
+    """
+    if algo not in _CONFIGS:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(_CONFIGS)}.")
+    cls = _CONFIGS[algo]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(settings) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown setting(s) {unknown} for --algo {algo}.")
+    system = settings.get("system", fields["system"].default)
+    features = settings.get("features", fields["features"].default)
+    merged = {**recipe(algo, system, features), **settings}
+    return cls(**merged)
+
+
+def recipes_help() -> str:
+    """The recipe table as text (for ``sdec-trl train --help``)."""
+    lines = ["per-system recipes (applied before any flag; see benchmarks/RESULTS.md):"]
+    for algo, systems in RECIPES.items():
+        for system, kinds in systems.items():
+            for kind, values in kinds.items():
+                shown = ", ".join(f"{k}={v}" for k, v in values.items()) or "(the defaults)"
+                lines.append(f"  {algo} {system} {kind}: {shown}")
+    return "\n".join(lines)
