@@ -226,11 +226,12 @@ def test_bandwidth_scales_reach_the_features_and_are_checked(tmp_path):
     trainer = SACTrainer(
         tiny(bandwidth_scales=(1.0, 1.0, 8.0), total_steps=400), tmp_path / "run", progress=False
     )
+    trainer.train()  # float32 features with the float64 scales
+    assert read_scalar(tmp_path / "run", "diag/z_std_max")
     features = trainer.critic.module.features
     torch.testing.assert_close(
         features.coordinate_scale, torch.tensor([1.0, 1.0, 8.0], dtype=torch.float64)
     )
-    trainer.close()
     with pytest.raises(ValueError, match="coordinate_scale must be 3 positive finite numbers"):
         SACTrainer(tiny(bandwidth_scales=(1.0, 2.0)), tmp_path / "bad", progress=False)
     assert not (tmp_path / "bad").exists()
@@ -254,3 +255,44 @@ def test_recipes_apply_before_the_flags(monkeypatch):
     assert "sac pendubot nystrom: num_features=2048" in recipes.recipes_help()
     with pytest.raises(ValueError, match=r"unknown setting\(s\) \['num_featurs'\]"):
         recipes.make_config("sac", num_featurs=3)
+
+
+def test_the_cli_trains_with_the_systems_recipe_and_flags_override_it(tmp_path):
+    from sdec_trl.training.recipes import recipe
+
+    common = ["--steps", "300", "--warmup", "100", "--num-envs", "4", "--eval-every", "300",
+              "--eval-episodes", "2", "--num-features", "32", "--batch-size", "32",
+              "--actor-hidden", "32", "32", "--threads", "1", "--no-compile", "--no-progress"]  # fmt: skip
+    expected = recipe("sac", "pendubot", "rff")
+    assert expected  # the pendubot has a recipe
+    assert main(["train", "--system", "pendubot", *common, "--out", str(tmp_path / "a")]) == 0
+    stored = json.loads((tmp_path / "a" / "config.json").read_text())
+    for key, value in expected.items():
+        assert stored[key] == (list(value) if isinstance(value, tuple) else value), key
+    args = [
+        "train",
+        "--system",
+        "pendubot",
+        *common,
+        "--no-terminate",
+        "--out",
+        str(tmp_path / "b"),
+    ]
+    assert main(args) == 0
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["terminate"] is False
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("system", ["pendubot", "cartpole"])
+def test_each_recipe_beats_the_zero_action_in_a_short_run(tmp_path, system):
+    from tensordict.nn import TensorDictModule
+
+    from sdec_trl.training.recipes import make_config
+
+    config = make_config("sac", system=system, total_steps=20_000, eval_every=20_000, threads=1)
+    summary = SACTrainer(config, tmp_path / "run", progress=False).train()
+    zero = TensorDictModule(
+        lambda obs: torch.zeros(*obs.shape[:-1], 1), in_keys=["observation"], out_keys=["action"]
+    )
+    baseline = evaluate_policy(zero, make_system(system))
+    assert summary["final_return_mean"] > baseline.mean + 0.5 * abs(baseline.mean)

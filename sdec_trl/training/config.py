@@ -49,7 +49,10 @@ def _check_features(config) -> None:
             not isinstance(scales, (tuple, list))
             or not scales
             or not all(
-                isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and c > 0
+                isinstance(c, (int, float))
+                and not isinstance(c, bool)
+                and math.isfinite(c)
+                and c > 0
                 for c in scales
             )
         ):

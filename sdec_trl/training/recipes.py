@@ -24,7 +24,29 @@ __all__ = ["RECIPES", "make_config", "recipe", "recipes_help"]
 #: ``algo -> system -> feature kind (or "*") -> settings``.
 RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "sac": {
+        # the defaults were measured here (benchmarks/RESULTS.md, "SDEC-SAC on the pendulum")
         "pendulum": {"*": {}},
+        # failure termination (falls end the episode) and velocity bandwidths 2 and 3: the
+        # critic's over-estimation drops from +120 to +2 at the start states and the 20k-step
+        # return from -297 to -19 .. -43 (2 seeds); the paper's -0.79 is not reached yet
+        "pendubot": {
+            "rff": {"terminate": True, "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0)},
+            "nystrom": {"terminate": True, "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0)},
+        },
+        # the authors' settings (4096 features, batch 1024, 5000 warm-up steps, reward x10,
+        # termination): -2.56 at 60k steps (one seed) where no cheaper setting tried (512
+        # features with or without termination, reward scaling, bandwidth scales) beat holding
+        # the hover thrust open loop (-21) within 20k steps; about 14 updates/s on one thread
+        "quadrotor2d": {
+            kind: {
+                "num_features": 4096,
+                "batch_size": 1024,
+                "warmup_steps": 5000,
+                "reward_scale": 10.0,
+                "terminate": True,
+            }
+            for kind in ("rff", "nystrom")
+        },
     },
     "npg": {
         "pendulum": {"*": {}},

@@ -66,8 +66,10 @@ def check_coordinate_scale(scale, dim: int) -> Tensor | None:
         values = torch.as_tensor(scale, dtype=torch.float64).reshape(-1)
     except (TypeError, ValueError, RuntimeError):
         values = None
-    if values is None or values.numel() != dim or not bool(
-        (torch.isfinite(values) & (values > 0)).all()
+    if (
+        values is None
+        or values.numel() != dim
+        or not bool((torch.isfinite(values) & (values > 0)).all())
     ):
         raise ValueError(
             f"coordinate_scale must be {dim} positive finite numbers (one per coordinate of "

@@ -199,8 +199,8 @@ class SpectralFeatures(Transform):
         return tensordict_reset
 
     def _feature_dtype(self) -> torch.dtype:
-        for buf in self.buffers():
-            if buf.is_floating_point():
+        for name, buf in self.named_buffers():
+            if buf.is_floating_point() and name != "coordinate_scale":  # kept in float64
                 return buf.dtype
         return torch.get_default_dtype()
 

@@ -1,0 +1,89 @@
+"""Precision near a goal (issue #11 item 4): SDEC-SAC against LQR where LQR is optimal.
+
+A noisy double integrator with a quadratic reward, ``p' = p + dt v``, ``v' = v + dt u`` (noise
+on ``v``), ``r = -(p^2 + 0.1 v^2 + 0.01 u^2)``, ``u`` in a box the LQR law never leaves from the
+start distribution: the LQR about the origin is the optimal policy (up to the discount). Prints
+the evaluation return (the protocol: 50 fixed starts, deterministic policy) of LQR and of
+SDEC-SAC per seed, the ratio, and the learned policy's action at the goal (a steady-state
+offset shows there).
+
+    python benchmarks/lq_precision.py [--steps 20000] [--seeds 0 1 2] [--features rff] [--set k=v ...]
+"""
+
+import argparse
+import tempfile
+import time
+
+import torch
+
+from sdec_trl import ControlSystem
+from sdec_trl.baselines import make_controller
+from sdec_trl.modules.actor import tanh_normal_parts
+from sdec_trl.training import SACTrainer, evaluate_policy
+from sdec_trl.training.recipes import make_config
+
+DT = 0.1
+
+
+def _f(s, a):
+    p, v = s.unbind(-1)
+    v = v + DT * a[..., 0]
+    return torch.stack([p + DT * v, v], -1)
+
+
+def _r(s, a):
+    return -(s[..., 0] ** 2 + 0.1 * s[..., 1] ** 2 + 0.01 * a[..., 0] ** 2)
+
+
+def _s0(batch_size, generator):
+    u = torch.rand(batch_size, 2, generator=generator, device=generator.device)
+    return (2.0 * u - 1.0) * torch.tensor([1.0, 0.5], device=generator.device)
+
+
+def double_integrator(sigma: float = 1.0) -> ControlSystem:
+    return ControlSystem(
+        name="double_integrator", state_dim=2, action_dim=1, dynamics=_f, reward=_r,
+        sample_initial_state=_s0, action_low=[-4.0], action_high=[4.0],
+        noise_std=[0.0, sigma * DT], horizon=100, dt=DT, gamma=0.99,
+        observation_low=[-2.0, -2.0], observation_high=[2.0, 2.0],
+        target_state=[0.0, 0.0], target_action=[0.0],
+    )  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--features", default="rff")
+    parser.add_argument("--sigma", type=float, default=1.0)
+    parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    system = double_integrator(args.sigma)
+    lqr = evaluate_policy(make_controller("lqr", system), system)
+    print(f"LQR: {lqr.mean:.4f} +- {lqr.std:.4f}")
+    extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    for seed in args.seeds:
+        config = make_config(
+            "sac", system=system.name, features=args.features, seed=seed,
+            total_steps=args.steps, eval_every=args.steps // 4, threads=1, **extra,
+        )  # fmt: skip
+        t0 = time.time()
+        with tempfile.TemporaryDirectory() as tmp:
+            trainer = SACTrainer(config, tmp, system=system, progress=False)
+            summary = trainer.train()
+            net, low, high = tanh_normal_parts(trainer.actor)
+            with torch.no_grad():  # the deterministic action (the mode) at the goal state
+                loc, _ = net(system.observe(torch.zeros(1, 2)))
+                at_goal = (high + low) / 2 + (high - low) / 2 * torch.tanh(loc)
+        curve = ", ".join(f"{e['mean']:.3f}" for e in summary["evaluations"])
+        ratio = summary["final_return_mean"] / lqr.mean
+        print(
+            f"SDEC-SAC {args.features} seed {seed}: {summary['final_return_mean']:.4f} "
+            f"(LQR ratio {ratio:.3f}); curve {curve}; action at the goal "
+            f"{float(at_goal.flatten()[0]):+.4f} (LQR: 0); {time.time() - t0:.0f} s"
+        )
+
+
+if __name__ == "__main__":
+    main()
