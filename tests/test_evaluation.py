@@ -57,3 +57,9 @@ def test_return_stops_at_the_first_done():
     # pushing right always leaves the track before the horizon: -1000 once, nothing after
     assert result.episode_length < 200
     assert all(-1000 - 200 * torch.pi**2 < r < -1000 for r in result.returns)
+
+
+def test_the_training_configs_evaluation_seed_is_the_protocols():
+    from sdec_trl.training import EVAL_SEED, SACConfig
+
+    assert SACConfig().eval_seed == EVAL_SEED  # validation starts only when asked for

@@ -240,3 +240,35 @@ def test_deepcopy_trains_its_own_parameters():
     grads = [p.grad for p in twin.actor_network_params.values(True, True)]
     assert all(g is not None and g.abs().sum() > 0 for g in grads)
     assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
+
+
+def test_independent_heads_read_their_own_feature_block():
+    system = ENV.system
+    m = 16
+    feats = RandomFourierFeatures(system, 2 * m, seed=0)
+    critic = SpectralCritic(feats, normalize=True, scale=3.0, heads=2)
+    module = TensorDictModule(critic, ["state", "action"], ["state_action_value"])
+    torch.manual_seed(2)
+    loss = SpectralSACLoss(make_actor(system, hidden=(32, 32)), module)
+    loss.make_value_estimator(gamma=0.97)
+    SoftUpdate(loss, tau=0.01)
+    td = batch()
+    params = loss.qvalue_network_params["module"]
+    joint = critic.ensemble_forward(td["state"], td["action"], params)  # [2, B, 1]
+    # head j is a one-block critic on features j*m .. (j+1)*m of the same draw
+    psi, reward = feats.embed(td["state"], td["action"])
+    for j in range(2):
+        block = torch.nn.functional.layer_norm(psi[:, j * m : (j + 1) * m], (m,))
+        w = params["head", "weight"][j, 0] * params["gain"][j] * 3.0
+        expected = reward + critic.discount * (block @ w + params["head", "bias"][j])
+        torch.testing.assert_close(joint[j, :, 0], expected, rtol=1e-5, atol=1e-5)
+    out = loss(td)  # trains: every head's weights get a gradient
+    out["loss_qvalue"].backward()
+    grad = loss.qvalue_network_params["module", "head", "weight"].grad
+    assert grad is not None and bool((grad[:, 0].abs().sum(-1) > 0).all())
+    with pytest.raises(ValueError, match="do not split into 3 equal blocks"):
+        SpectralCritic(RandomFourierFeatures(system, 32, seed=0), heads=3)
+    from sdec_trl.training import SACConfig
+
+    with pytest.raises(ValueError, match="independent_heads needs features='rff'"):
+        SACConfig(features="nystrom", independent_heads=True)

@@ -46,6 +46,13 @@ class SpectralCritic(nn.Module):
             system's discount.
         reward_scale (float, optional): the ``c`` of ``Q = c r + gamma (...)``: must equal the
             training-time reward scaling of the environment (1 when rewards are not scaled).
+        heads (int, optional): independent feature blocks, one per head of the ensemble: the
+            ``m`` features split into ``heads`` blocks of ``m / heads`` (each block normalised
+            on its own), head ``j`` reading block ``j`` only. With random features the blocks
+            are independent draws, so the heads are independent estimates and the clipped
+            double-Q minimum is a real lower estimate; with shared features (``heads = 1``,
+            the default) every head is a least-squares fit of the same targets on the same
+            features and at convergence they coincide. :meth:`forward` uses block 0.
 
     Examples:
         >>> import torch
@@ -70,6 +77,7 @@ class SpectralCritic(nn.Module):
         scale: float = 1.0,
         discount: float | None = None,
         reward_scale: float = 1.0,
+        heads: int = 1,
     ) -> None:
         super().__init__()
         if not isinstance(features, SpectralFeatures):
@@ -87,7 +95,14 @@ class SpectralCritic(nn.Module):
         self.discount = float(features.system.gamma if discount is None else discount)
         if not 0.0 < self.discount <= 1.0:
             raise ValueError(f"discount must lie in (0, 1], got {self.discount!r}.")
-        m = features.num_features
+        if isinstance(heads, bool) or not isinstance(heads, int) or heads < 1:
+            raise ValueError(f"heads must be an integer >= 1, got {heads!r}.")
+        if features.num_features % heads:
+            raise ValueError(
+                f"the {features.num_features} features do not split into {heads} equal blocks."
+            )
+        self.heads = heads
+        m = features.num_features // heads
         dtype = features._feature_dtype()
         self.head = nn.Linear(m, 1, dtype=dtype)
         if self.normalize:
@@ -105,7 +120,10 @@ class SpectralCritic(nn.Module):
         This part has no trainable parameter; :meth:`head_values` applies the heads.
         """
         psi, reward = self.features.embed(state, action)
-        if self.normalize:
+        if self.normalize and self.heads > 1:
+            blocks = psi.reshape(*psi.shape[:-1], self.heads, -1)
+            psi = nn.functional.layer_norm(blocks, (blocks.shape[-1],)).reshape(psi.shape)
+        elif self.normalize:
             psi = nn.functional.layer_norm(psi, (psi.shape[-1],))
         reward = reward.to(psi.dtype)
         if self.reward_scale != 1.0:
@@ -127,12 +145,22 @@ class SpectralCritic(nn.Module):
         if self.scale != 1.0:
             weight = weight * self.scale
         flat = psi.reshape(-1, psi.shape[-1])
-        q = torch.addmm(bias.transpose(0, 1), flat, weight.transpose(0, 1))  # [B, N]
+        if self.heads == 1:
+            q = torch.addmm(bias.transpose(0, 1), flat, weight.transpose(0, 1))  # [B, N]
+        else:
+            if weight.shape[0] != self.heads:
+                raise ValueError(
+                    f"{weight.shape[0]} heads given for a critic of {self.heads} feature blocks."
+                )
+            blocks = flat.reshape(flat.shape[0], self.heads, -1)  # [B, N, m / N]
+            q = torch.einsum("bnk,nk->bn", blocks, weight) + bias.transpose(0, 1)
         q = torch.addcmul(reward.reshape(-1, 1), q, q.new_tensor(self.discount))
         return q.transpose(0, 1).reshape(weight.shape[0], *psi.shape[:-1])
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         psi, reward = self.embed(state, action)
+        if self.heads > 1:
+            psi = psi[..., : self.head.in_features]
         if self.normalize:
             psi = psi * self.gain
         if self.scale != 1.0:

@@ -87,6 +87,9 @@ class TrainConfig:
         num_envs: parallel environments of the batched training env.
         eval_every: frames between two evaluations (the protocol of ../shared/SYSTEMS.md).
         eval_episodes: episodes per evaluation (50 in the protocol).
+        eval_seed: seed of the evaluation starts and noise; the protocol's fixed seed by
+            default. Tune settings with another one (validation starts), then report on the
+            protocol's.
         checkpoint_every: frames between two checkpoints (0: at every evaluation only).
         reward_scale: training-time reward multiplier (evaluation never scales).
         terminate: use the system's optional training-time failure termination.
@@ -107,6 +110,7 @@ class TrainConfig:
     num_envs: int = 8
     eval_every: int = 2_500
     eval_episodes: int = 50
+    eval_seed: int = 20_231_124
     checkpoint_every: int = 0
     reward_scale: float = 1.0
     terminate: bool = False
@@ -123,6 +127,7 @@ class TrainConfig:
         ):
             raise ValueError(f"sigma must be a finite number >= 0, got {self.sigma!r}.")
         _int_at_least("seed", self.seed, 0)
+        _int_at_least("eval_seed", self.eval_seed, 0)
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes"):
             _positive_int(name, getattr(self, name))
         _int_at_least("checkpoint_every", self.checkpoint_every, 0)
@@ -183,6 +188,10 @@ class SACConfig(TrainConfig):
         normalize: the authors' LayerNorm normalisation of the features.
         feature_scale: fixed multiplier of the (normalised) features.
         num_critics: heads of the clipped double-Q ensemble.
+        independent_heads: give each head its own ``num_features`` random features (an
+            independent draw; ``num_critics`` times the feature cost) instead of sharing one
+            set, on which the heads' least-squares fits coincide and the double-Q minimum
+            checks no over-estimation. Random features only.
         critic_hidden: hidden widths of the MLP critic (``features = "mlp"``).
         actor_hidden, actor_activation: the actor MLP.
         actor_lr, critic_lr, alpha_lr: Adam learning rates.
@@ -215,6 +224,7 @@ class SACConfig(TrainConfig):
     normalize: bool = True
     feature_scale: float = 10.0
     num_critics: int = 2
+    independent_heads: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
     actor_activation: str = "relu"
@@ -249,6 +259,11 @@ class SACConfig(TrainConfig):
                 )
             setattr(self, name, tuple(int(h) for h in widths))
         _check_features(self)
+        if self.independent_heads and self.features != "rff":
+            raise ValueError(
+                "independent_heads needs features='rff' (independent draws per head); Nystrom "
+                f"features of one Gram matrix are not independent, got {self.features!r}."
+            )
         for name in (
             "num_critics",
             "target_update_every",

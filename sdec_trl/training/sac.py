@@ -40,12 +40,14 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         critic = MLPCritic(system.obs_dim, system.action_dim, hidden=config.critic_hidden)
         in_keys = ["observation", "action"]
     else:
-        features = make_features(config, system)
+        heads = config.num_critics if config.independent_heads else 1
+        features = make_features(config, system, num_features=config.num_features * heads)
         critic = SpectralCritic(
             features,
             normalize=config.normalize,
             scale=config.feature_scale,
             reward_scale=config.reward_scale,
+            heads=heads,
         )
         in_keys = ["state", "action"]
     qvalue = TensorDictModule(critic, in_keys=in_keys, out_keys=["state_action_value"]).to(device)

@@ -208,6 +208,7 @@ class Trainer:
             self.policy(),
             self.eval_system,
             num_episodes=self.config.eval_episodes,
+            seed=self.config.eval_seed,
             device=self.device,
         )
 
