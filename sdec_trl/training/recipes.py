@@ -28,9 +28,15 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         "pendulum": {"*": {}},
         # failure termination (falls end the episode) and velocity bandwidths 2 and 3: the
         # critic's over-estimation drops from +120 to +2 at the start states and the 20k-step
-        # return from -297 to -19 .. -43 (2 seeds); the paper's -0.79 is not reached yet
+        # return from -297 to -19 .. -43 (2 seeds); independent heads stop the upward drift
+        # of Q that remains (30k steps, seed 0: sigma 0 -741 -> -13.1, sigma 1 -22.5 -> -20.3);
+        # the paper's -0.79 / -3.88 are not reached yet
         "pendubot": {
-            "rff": {"terminate": True, "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0)},
+            "rff": {
+                "terminate": True,
+                "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0),
+                "independent_heads": True,
+            },
             "nystrom": {"terminate": True, "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0)},
         },
         # the authors' settings (4096 features, batch 1024, 5000 warm-up steps, reward x10,
