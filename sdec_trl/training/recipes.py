@@ -1,4 +1,4 @@
-"""Per-system recipes: the settings measured to work on each built-in system, in one table.
+"""Per-system recipes: the settings measured best so far on each built-in system, in one table.
 
 A config built by :func:`make_config` (what ``sdec-trl train`` does) takes, in this order, the
 dataclass defaults (measured on the pendulum), then the recipe of its system for the algorithm
@@ -9,7 +9,7 @@ A plain ``SACConfig(system=...)`` is the dataclass defaults alone, with no recip
 Each entry of :data:`RECIPES` maps ``algo -> system -> kind -> {field: value}``, where ``kind`` is
 a feature kind (``rff``, ``nystrom``, ``mlp``) or ``"*"`` for every kind (the kind's own entry
 wins over ``"*"``). Why each value is what it is, with the runs that measured it, is in
-benchmarks/RESULTS.md ("Per-system recipes").
+benchmarks/RESULTS.md ("Why SDEC-SAC fails beyond the pendulum", finding 7).
 """
 
 from __future__ import annotations
