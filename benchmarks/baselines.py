@@ -4,7 +4,7 @@ For each system, noise level and controller, runs ``evaluate_policy`` (50 fixed-
 deterministic policy, undiscounted return at reward scale 1) on ``make_system(name, sigma)`` with
 the controller's default options, and prints the mean +- std of the return, the wall-clock
 seconds per episode (the 50 episodes run as one batch: batch time / 50), and beside them the
-paper's Table I numbers for iLQR and energy-based control (../shared/SYSTEMS.md).
+paper's Table I numbers for iLQR and energy-based control (docs/systems.md).
 
     python benchmarks/baselines.py [--systems ...] [--sigmas 0 1] [--controllers ...]
                                    [--episodes 50] [--threads 1]

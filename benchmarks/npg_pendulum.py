@@ -3,7 +3,7 @@
 For each noise level and seed, runs ``--iterations`` iterations of Algorithm 1 with the default
 NPGConfig (512 random features, a 21-point torque grid, fresh samples every iteration from 100
 parallel environments), evaluating the greedy (argmax) policy after every iteration with the
-protocol of ../shared/SYSTEMS.md. Prints the seed-averaged return and wall-clock time per
+protocol of docs/systems.md. Prints the seed-averaged return and wall-clock time per
 iteration.
 
     python benchmarks/npg_pendulum.py [--iterations 10] [--seeds 0 1 2] [--threads 2]

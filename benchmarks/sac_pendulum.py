@@ -2,7 +2,7 @@
 
 For each noise level and critic (random features, Nystrom, and the MLP-critic SAC baseline of the
 same pipeline) and each seed, trains for ``--steps`` environment steps, evaluating every
-``--eval-every`` steps with the protocol of ../shared/SYSTEMS.md (50 fixed-seed episodes,
+``--eval-every`` steps with the protocol of docs/systems.md (50 fixed-seed episodes,
 deterministic policy). Prints, per (sigma, critic): the return averaged over seeds at every
 evaluation, the first evaluation at which the seed-average reaches ``--threshold`` (and the
 mean wall-clock time to it, training plus evaluations, from the trainer's start), the final

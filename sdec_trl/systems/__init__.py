@@ -1,6 +1,6 @@
 """Control systems: the :class:`ControlSystem` abstraction and the four benchmark systems.
 
-The built-ins follow ../shared/SYSTEMS.md exactly; :func:`make_system` builds one by name.
+The built-ins follow docs/systems.md exactly; :func:`make_system` builds one by name.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def make_system(name: str, sigma: float = 0.0, **options) -> ControlSystem:
     Args:
         name (str): one of ``"pendulum"``, ``"pendubot"``, ``"cartpole"``, ``"quadrotor2d"``.
         sigma (float): the noise level; the noise std is ``sigma * dt`` on the coordinates listed
-            in ../shared/SYSTEMS.md (``sigma = 0`` is noiseless, the paper's "noisy" is 1.0).
+            in docs/systems.md (``sigma = 0`` is noiseless, the paper's "noisy" is 1.0).
         **options: system-specific options, e.g. ``terminate=True`` for the optional training
             termination of ``pendubot`` and ``quadrotor2d``.
 

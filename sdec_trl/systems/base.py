@@ -64,7 +64,7 @@ class ControlSystem:
 
     The public methods :meth:`dynamics` and :meth:`reward` clip the action to the action box
     before calling the user's functions, so that the reward is always evaluated on the action
-    actually applied (../shared/SYSTEMS.md, "Common conventions").
+    actually applied (docs/systems.md, "Common conventions").
 
     Args:
         name (str): a short identifier (used in logs and run folders).

@@ -1,6 +1,6 @@
 """Cart-pole swing-up (``cartpole``) on a track of half-length 2.4.
 
-See ../shared/SYSTEMS.md. State ``[pos, vel, theta, theta_dot]``, ``theta = 0`` hangs down,
+See docs/systems.md. State ``[pos, vel, theta, theta_dot]``, ``theta = 0`` hangs down,
 upright is ``theta = pi``. Explicit Euler with ``dt = 0.02``; leaving the track ends the episode
 with a reward of -1000 for that step, in training and in evaluation.
 """

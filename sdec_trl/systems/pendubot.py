@@ -1,6 +1,6 @@
 """Pendubot balance (``pendubot``): a two-link arm actuated at the shoulder only.
 
-See ../shared/SYSTEMS.md. State ``[theta1, theta2, theta1_dot, theta2_dot]``; ``theta1`` is link
+See docs/systems.md. State ``[theta1, theta2, theta1_dot, theta2_dot]``; ``theta1`` is link
 1's absolute angle from the horizontal (upright at ``pi/2``), ``theta2`` the relative angle of
 link 2. ``M(q) q_ddot + C(q, q_dot) q_dot + G(q) = [tau, 0]``, integrated with RK4 sub-steps.
 """

@@ -1,6 +1,6 @@
 """Pendulum swing-up (``pendulum``): gymnasium's ``Pendulum-v1`` with additive Gaussian noise.
 
-See ../shared/SYSTEMS.md. State ``[theta, theta_dot]`` with ``theta = 0`` upright; the angle is
+See docs/systems.md. State ``[theta, theta_dot]`` with ``theta = 0`` upright; the angle is
 not wrapped in the state (as in gymnasium), only in the reward.
 """
 

@@ -1,6 +1,6 @@
 """Planar quadrotor hover (``quadrotor2d``).
 
-See ../shared/SYSTEMS.md. State ``[px, px_dot, pz, pz_dot, theta, theta_dot]``; two rotors with
+See docs/systems.md. State ``[px, px_dot, pz, pz_dot, theta, theta_dot]``; two rotors with
 thrust ``T_i = 0.075 clip(a_i, -1, 1) + 0.075`` in ``[0, 0.15]`` N; one RK4 step per control step.
 The goal is to hover at ``px = 0, pz = 0.5``.
 """

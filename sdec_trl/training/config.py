@@ -85,7 +85,7 @@ class TrainConfig:
         seed: the seed of everything random in the run (torch, environments, features).
         total_steps: environment steps (frames) to train for, over all parallel envs.
         num_envs: parallel environments of the batched training env.
-        eval_every: frames between two evaluations (the protocol of ../shared/SYSTEMS.md).
+        eval_every: frames between two evaluations (the protocol of docs/systems.md).
         eval_episodes: episodes per evaluation (50 in the protocol).
         eval_seed: seed of the evaluation starts and noise; the protocol's fixed seed by
             default. Tune settings with another one (validation starts), then report on the

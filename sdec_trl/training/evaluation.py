@@ -1,4 +1,4 @@
-"""The evaluation protocol, written once for every controller (../shared/SYSTEMS.md).
+"""The evaluation protocol, written once for every controller (docs/systems.md).
 
 50 episodes from fixed seeds, the deterministic policy (the mean action), the undiscounted
 episode return at reward scale 1 (no training-time reward scaling, no optional training-time
@@ -71,7 +71,7 @@ def evaluate_policy(
     device: torch.device | str | None = None,
     max_steps: int | None = None,
 ) -> EvaluationResult:
-    """Runs the evaluation protocol of ../shared/SYSTEMS.md for ``policy`` on ``system``.
+    """Runs the evaluation protocol of docs/systems.md for ``policy`` on ``system``.
 
     Args:
         policy: a TensorDict module (or callable) reading the env's keys (``observation``,

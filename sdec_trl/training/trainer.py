@@ -203,7 +203,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self) -> EvaluationResult:
-        """The protocol of ../shared/SYSTEMS.md on the noise-level system, reward scale 1."""
+        """The protocol of docs/systems.md on the noise-level system, reward scale 1."""
         return evaluate_policy(
             self.policy(),
             self.eval_system,
