@@ -219,12 +219,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 def _cmd_upgrade_checkpoint(args: argparse.Namespace) -> int:
     from sdec_trl.training.checkpoint import upgrade_checkpoint
 
-    if not args.trust:
-        raise ValueError(
-            "upgrading reads the old checkpoint by unpickling it, which can run any code it "
-            "contains: pass --trust only for a checkpoint you wrote yourself."
-        )
-    path = upgrade_checkpoint(args.checkpoint, trust=True)
+    path = upgrade_checkpoint(args.checkpoint, trust=args.trust)  # refuses without --trust
     print(f"rewrote {path} in the safe checkpoint format")
     return 0
 

@@ -59,7 +59,16 @@ def test_return_stops_at_the_first_done():
     assert all(-1000 - 200 * torch.pi**2 < r < -1000 for r in result.returns)
 
 
-def test_the_training_configs_evaluation_seed_is_the_protocols():
-    from sdec_trl.training import EVAL_SEED, SACConfig
+def test_training_evaluations_use_the_protocol_starts_unless_told_otherwise(tmp_path):
+    from sdec_trl.training import EVAL_SEED, SACConfig, SACTrainer, evaluate_policy
 
-    assert SACConfig().eval_seed == EVAL_SEED  # validation starts only when asked for
+    kw = dict(num_envs=4, warmup_steps=100, total_steps=200, eval_episodes=5, num_features=16,
+              batch_size=16, actor_hidden=(16, 16), threads=1, compile=False)  # fmt: skip
+    protocol = SACTrainer(SACConfig(**kw), tmp_path / "a", progress=False)
+    assert protocol.config.eval_seed == EVAL_SEED
+    reference = evaluate_policy(protocol.policy(), protocol.eval_system, num_episodes=5)
+    assert protocol.evaluate().returns == reference.returns  # the protocol's starts and noise
+    other = SACTrainer(SACConfig(eval_seed=7, **kw), tmp_path / "b", progress=False)
+    assert other.evaluate().returns != reference.returns  # validation starts: other episodes
+    protocol.close()
+    other.close()

@@ -286,6 +286,16 @@ class SACConfig(TrainConfig):
         _int_at_least("warmup_steps", self.warmup_steps, 0)
         self._check_some_update_runs()
 
+    @property
+    def frames_per_round(self) -> int:
+        """Frames collected between two rounds of updates (``num_envs * steps_per_round``)."""
+        return self.num_envs * self.steps_per_round
+
+    @property
+    def warmup_frames(self) -> int:
+        """``warmup_steps`` rounded up to whole collection rounds (what actually runs)."""
+        return -(-self.warmup_steps // self.frames_per_round) * self.frames_per_round
+
     def _check_some_update_runs(self) -> None:
         """Refuses settings under which training would end without one gradient update."""
         if self.buffer_size < self.batch_size:
@@ -293,8 +303,7 @@ class SACConfig(TrainConfig):
                 f"buffer_size ({self.buffer_size}) must be >= batch_size ({self.batch_size}): "
                 "a minibatch is drawn from the replay buffer."
             )
-        per_round = self.num_envs * self.steps_per_round
-        warmup = -(-self.warmup_steps // per_round) * per_round
+        per_round, warmup = self.frames_per_round, self.warmup_frames
         rounds = -(-self.total_steps // per_round)
         # the first round with updates: after the warm-up, with batch_size frames stored
         first = max(warmup // per_round + 1, -(-self.batch_size // per_round))

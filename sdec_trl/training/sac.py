@@ -106,13 +106,12 @@ class SACTrainer(Trainer):
         self.replay_buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer_size, device=device)
         )
-        frames_per_batch = cfg.num_envs * cfg.steps_per_round
         # the warm-up covers whole collection rounds (the Collector would round it up anyway)
-        self.warmup_frames = -(-cfg.warmup_steps // frames_per_batch) * frames_per_batch
+        self.warmup_frames = cfg.warmup_frames
         self.collector = Collector(
             env,
             self.actor,
-            frames_per_batch=frames_per_batch,
+            frames_per_batch=cfg.frames_per_round,
             total_frames=-1,
             init_random_frames=self.warmup_frames,
             device=device,
