@@ -249,7 +249,7 @@ def test_npg_step_is_eta_times_w():
     out, solution = npg.step(data)
     torch.testing.assert_close(policy.theta - before, 0.25 * solution.weight, rtol=0, atol=1e-12)
     torch.testing.assert_close(out["theta_step"], 0.25 * solution.weight)
-    with pytest.raises(ValueError, match="step_size must be a positive finite number"):
+    with pytest.raises(ValueError, match="step_size must be a finite number > 0"):
         NaturalPolicyGradient(policy, LSPELoss(17), step_size=0.0)
     with pytest.raises(ValueError, match="feature width 17"):
         NaturalPolicyGradient(policy, LSPELoss(16), step_size=1.0)

@@ -94,9 +94,9 @@ def test_user_system_is_differentiable_in_the_action():
         (dict(noise_std=[0.1]), r"noise_std must have length 2"),
         (dict(noise_std=[0.1, -0.1]), r"noise_std must be non-negative"),
         (dict(horizon=0), r"horizon must be an integer >= 1"),
-        (dict(dt=0.0), r"dt must be a positive finite number"),
+        (dict(dt=0.0), r"dt must be a finite number > 0"),
         (dict(gamma=1.0), r"gamma must lie in \(0, 1\)"),
-        (dict(state_dim=0), r"state_dim must be a positive integer"),
+        (dict(state_dim=0), r"state_dim must be an integer >= 1"),
         (dict(dynamics=None), r"dynamics must be callable"),
         (dict(termination=lambda s: s[..., 0] > 0.4), None),
         (

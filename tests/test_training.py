@@ -150,8 +150,14 @@ def test_config_validation():
         ValueError, match=r"unknown system 'acrobot'.*pass the ControlSystem itself"
     ):
         SACTrainer(SACConfig(system="acrobot"), "/nonexistent/never-created", progress=False)
-    with pytest.raises(ValueError, match=r"num_landmarks \(16\) must be >= num_features \(32\)"):
-        SACConfig(features="nystrom", num_features=32, num_landmarks=16)
+    # the feature transform checks what it is given, when the trainer builds it
+    bad = SACConfig(features="nystrom", num_features=32, num_landmarks=16)
+    with pytest.raises(
+        ValueError, match=r"num_features \(32\) must not exceed num_landmarks \(16\)"
+    ):
+        SACTrainer(bad, "/nonexistent/never-created", progress=False)
+    with pytest.raises(ValueError, match="sigma must be a finite number >= 0"):
+        SACTrainer(SACConfig(sigma=-1.0), "/nonexistent/never-created", progress=False)
     with pytest.raises(ValueError, match=r"kernel_alpha must lie in \[0, 1\)"):
         SACConfig(kernel_alpha=1.0)
     with pytest.raises(ValueError, match="terminate=True is the optional training termination"):

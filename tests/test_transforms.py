@@ -352,7 +352,7 @@ def test_moving_to_a_device_moves_the_draws(device):
         ),
         (
             lambda: RandomFourierFeatures(PENDULUM, 8, bandwidth=0.0),
-            r"bandwidth must be a positive finite number",
+            r"bandwidth must be a finite number > 0",
         ),
         (
             lambda: NystromFeatures(PENDULUM, 8, num_landmarks=16, bandwidth=-1.0),

@@ -49,6 +49,7 @@ from sdec_trl.baselines.lqr import (
 )
 from sdec_trl.baselines.mpc import OpenLoopILQR, RecedingHorizonILQR
 from sdec_trl.baselines.sampling_mpc import CrossEntropyMPC
+from sdec_trl.checks import check_int
 from sdec_trl.systems import ControlSystem
 
 __all__ = [
@@ -149,12 +150,6 @@ def _require_target(system: ControlSystem, controller: str) -> None:
         )
 
 
-def _check_horizon(value, name: str = "horizon") -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
-    return value
-
-
 def _make_lqr(
     system: ControlSystem,
     *,
@@ -207,7 +202,7 @@ def _make_ilqr(
     state_cost: float | Sequence[float] | None = _UNSET,
     action_cost: float | Sequence[float] | None = _UNSET,
 ) -> TensorDictModule:
-    horizon = system.horizon if horizon is None else _check_horizon(horizon)
+    horizon = system.horizon if horizon is None else check_int("horizon", horizon)
     weights = _lqr_weights(system, state_cost, action_cost)
     planner = ILQR(
         system,
@@ -240,7 +235,7 @@ def _make_ilqr_mpc(
     state_cost: float | Sequence[float] | None = _UNSET,
     action_cost: float | Sequence[float] | None = _UNSET,
 ) -> TensorDictModule:
-    horizon = _check_horizon(horizon)
+    horizon = check_int("horizon", horizon)
     weights = _lqr_weights(system, state_cost, action_cost)
     initial_policy = _initial_policy(system, initial_guess, weights)
     terminal_weight = gain = restart = None

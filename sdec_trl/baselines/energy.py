@@ -39,6 +39,7 @@ import math
 import torch
 from torch import nn
 
+from sdec_trl.checks import check_positive
 from sdec_trl.systems import ControlSystem
 from sdec_trl.systems import cartpole as _cartpole
 from sdec_trl.systems import pendubot as _pendubot
@@ -62,13 +63,6 @@ def _sign(x: Tensor) -> Tensor:
     return torch.where(x >= 0, torch.ones_like(x), -torch.ones_like(x))
 
 
-def _positive(value, name: str) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or value <= 0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}.")
-    return float(value)
-
-
 class PendulumEnergyControl(nn.Module):
     """Astrom-Furuta energy pumping for the torque-driven pendulum (``pendulum``).
 
@@ -86,7 +80,7 @@ class PendulumEnergyControl(nn.Module):
 
     def __init__(self, gain: float = 10.0) -> None:
         super().__init__()
-        self.gain = _positive(gain, "gain")
+        self.gain = check_positive("gain", gain)
 
     def forward(self, state: Tensor) -> Tensor:
         theta, theta_dot = state[..., 0], state[..., 1]
@@ -127,12 +121,12 @@ class CartPoleEnergyControl(nn.Module):
         velocity_gain: float = 0.3,
     ) -> None:
         super().__init__()
-        self.gain = _positive(gain, "gain")
-        self.pump_limit = _positive(pump_limit, "pump_limit")
+        self.gain = check_positive("gain", gain)
+        self.pump_limit = check_positive("pump_limit", pump_limit)
         if self.pump_limit > 1.0:
             raise ValueError(f"pump_limit must lie in (0, 1], got {pump_limit!r}.")
-        self.position_gain = _positive(position_gain, "position_gain")
-        self.velocity_gain = _positive(velocity_gain, "velocity_gain")
+        self.position_gain = check_positive("position_gain", position_gain)
+        self.velocity_gain = check_positive("velocity_gain", velocity_gain)
 
     def forward(self, state: Tensor) -> Tensor:
         pos, vel, theta, theta_dot = state.unbind(-1)
@@ -174,10 +168,10 @@ class PendubotEnergyControl(nn.Module):
         k_inertia: float = 0.05,
     ) -> None:
         super().__init__()
-        self.k_energy = _positive(k_energy, "k_energy")
-        self.k_velocity = _positive(k_velocity, "k_velocity")
-        self.k_position = _positive(k_position, "k_position")
-        self.k_inertia = _positive(k_inertia, "k_inertia")
+        self.k_energy = check_positive("k_energy", k_energy)
+        self.k_velocity = check_positive("k_velocity", k_velocity)
+        self.k_position = check_positive("k_position", k_position)
+        self.k_inertia = check_positive("k_inertia", k_inertia)
         d = _pendubot
         bound = 2.0 * (d.D4 + d.D5) * d.GRAVITY * d.D1
         if self.k_inertia / self.k_energy <= bound:
@@ -238,9 +232,9 @@ class QuadrotorHoverControl(nn.Module):
         max_tilt: float = 0.3,
     ) -> None:
         super().__init__()
-        self.position_frequency = _positive(position_frequency, "position_frequency")
-        self.attitude_frequency = _positive(attitude_frequency, "attitude_frequency")
-        self.max_tilt = _positive(max_tilt, "max_tilt")
+        self.position_frequency = check_positive("position_frequency", position_frequency)
+        self.attitude_frequency = check_positive("attitude_frequency", attitude_frequency)
+        self.max_tilt = check_positive("max_tilt", max_tilt)
 
     def forward(self, state: Tensor) -> Tensor:
         q = _quad
@@ -283,7 +277,7 @@ class CatchSwitch(nn.Module):
         self.system = system
         self.swing_up = swing_up
         self.lqr = lqr
-        self.level = _positive(level, "catch_level")
+        self.level = check_positive("catch_level", level)
         self.register_buffer("value_matrix", value_matrix.detach().to(torch.float64).clone())
         self.register_buffer("target_state", system.target_state.to(torch.float64).clone())
 

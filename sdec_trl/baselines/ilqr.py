@@ -49,6 +49,7 @@ import torch
 
 from sdec_trl.baselines.box_qp import box_qp
 from sdec_trl.baselines.expansion import expand_cost, linearize_dynamics
+from sdec_trl.checks import check_int, check_nonnegative, check_positive
 from sdec_trl.systems import ControlSystem
 
 __all__ = ["ILQR", "ILQRSolution"]
@@ -82,20 +83,6 @@ def _simulation_state(x0: Tensor) -> Tensor:
     """``x0`` detached, in its own floating dtype (float64 for anything else)."""
     x0 = x0.detach()
     return x0 if x0.dtype in (torch.float32, torch.float64) else x0.to(torch.float64)
-
-
-def _check_int(value, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
-    return value
-
-
-def _check_float(value, name: str, *, positive: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or value < 0 or (positive and value == 0):
-        kind = "> 0" if positive else ">= 0"
-        raise ValueError(f"{name} must be a finite number {kind}, got {value!r}.")
-    return float(value)
 
 
 class ILQR:
@@ -164,14 +151,14 @@ class ILQR:
                 f"system must be a sdec_trl.ControlSystem, got {type(system).__name__}."
             )
         self.system = system
-        self.horizon = _check_int(horizon, "horizon", 1)
-        self.max_iter = _check_int(max_iter, "max_iter", 0)
-        self.tol = _check_float(tol, "tol")
-        self.mu_init = _check_float(mu_init, "mu_init")
-        self.mu_min = _check_float(mu_min, "mu_min")
-        self.mu_max = _check_float(mu_max, "mu_max", positive=True)
+        self.horizon = check_int("horizon", horizon, 1)
+        self.max_iter = check_int("max_iter", max_iter, 0)
+        self.tol = check_nonnegative("tol", tol)
+        self.mu_init = check_nonnegative("mu_init", mu_init)
+        self.mu_min = check_nonnegative("mu_min", mu_min)
+        self.mu_max = check_positive("mu_max", mu_max)
         self.mu_factor = 1.6
-        steps = _check_int(line_search_steps, "line_search_steps", 1)
+        steps = check_int("line_search_steps", line_search_steps, 1)
         self.alphas = 0.5 ** torch.arange(steps, dtype=torch.float64)
         n = system.state_dim
         if terminal_weight is not None:
@@ -409,7 +396,7 @@ class ILQR:
         n, m, T = system.state_dim, system.action_dim, self.horizon
         if x0.dim() != 2 or x0.shape[-1] != n:
             raise ValueError(f"x0 must have shape [batch, {n}], got {tuple(x0.shape)}.")
-        iters = self.max_iter if max_iter is None else _check_int(max_iter, "max_iter", 0)
+        iters = self.max_iter if max_iter is None else check_int("max_iter", max_iter, 0)
         x0 = _simulation_state(x0)
         B = x0.shape[0]
         if actions is None and len(self.initial_policies) > 1:
@@ -449,7 +436,7 @@ class ILQR:
                 f"action_dim), got {tuple(actions.shape)}."
             )
         S = actions.shape[1]
-        iters = self.max_iter if max_iter is None else _check_int(max_iter, "max_iter", 0)
+        iters = self.max_iter if max_iter is None else check_int("max_iter", max_iter, 0)
         x0 = _simulation_state(x0)
         if x0.dim() != 2 or x0.shape[-1] != n:
             raise ValueError(f"x0 must have shape [batch, {n}], got {tuple(x0.shape)}.")

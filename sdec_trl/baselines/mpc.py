@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from sdec_trl.baselines.ilqr import ILQR
+from sdec_trl.checks import check_int
 
 __all__ = ["OpenLoopILQR", "RecedingHorizonILQR"]
 
@@ -154,17 +155,9 @@ class RecedingHorizonILQR(nn.Module):
         super().__init__()
         if not isinstance(planner, ILQR):
             raise ValueError(f"planner must be an ILQR, got {type(planner).__name__}.")
-        for name, value in (("replan_every", replan_every), ("iterations", iterations)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
-        if initial_iterations is not None and (
-            isinstance(initial_iterations, bool)
-            or not isinstance(initial_iterations, int)
-            or initial_iterations < 1
-        ):
-            raise ValueError(
-                f"initial_iterations must be an integer >= 1 or None, got {initial_iterations!r}."
-            )
+        check_int("replan_every", replan_every)
+        check_int("iterations", iterations)
+        check_int("initial_iterations", initial_iterations, optional=True)
         if replan_every > planner.horizon:
             raise ValueError(
                 f"replan_every ({replan_every}) must not exceed the MPC horizon "

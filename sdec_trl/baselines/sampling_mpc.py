@@ -26,26 +26,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from sdec_trl.checks import check_int, check_positive, check_real
 from sdec_trl.systems import ControlSystem
 
 __all__ = ["CrossEntropyMPC"]
 
 Tensor = torch.Tensor
-
-
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
-    return value
-
-
-def _fraction(name: str, value, *, closed: bool = True) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    ok = ok and (0.0 <= value <= 1.0 if closed else 0.0 <= value < 1.0)
-    if not ok:
-        bound = "]" if closed else ")"
-        raise ValueError(f"{name} must lie in [0, 1{bound}, got {value!r}.")
-    return float(value)
 
 
 class CrossEntropyMPC(nn.Module):
@@ -101,19 +87,20 @@ class CrossEntropyMPC(nn.Module):
         if not isinstance(system, ControlSystem):
             raise ValueError(f"system must be a ControlSystem, got {type(system).__name__}.")
         self.system = system
-        self.horizon = _positive_int("horizon", horizon)
-        self.samples = _positive_int("samples", samples)
-        self.iterations = _positive_int("iterations", iterations)
-        self.elites = _positive_int("elites", elites)
+        self.horizon = check_int("horizon", horizon)
+        self.samples = check_int("samples", samples)
+        self.iterations = check_int("iterations", iterations)
+        self.elites = check_int("elites", elites)
         if self.elites > self.samples:
             raise ValueError(f"elites ({elites}) must not exceed samples ({samples}).")
         for name, value in (("init_std", init_std), ("min_std", min_std)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-                raise ValueError(f"{name} must be a positive number, got {value!r}.")
+            check_positive(name, value)
         self.init_std = float(init_std)
         self.min_std = float(min_std)
-        self.momentum = _fraction("momentum", momentum, closed=False)
-        self.noise_correlation = _fraction("noise_correlation", noise_correlation, closed=False)
+        self.momentum = check_real("momentum", momentum, low=0.0, high=1.0, high_open=True)
+        self.noise_correlation = check_real(
+            "noise_correlation", noise_correlation, low=0.0, high=1.0, high_open=True
+        )
         self.seed = int(seed)
         self.generator: torch.Generator | None = None
         self.plan: Tensor | None = None  # [N, horizon, action_dim], the warm starts

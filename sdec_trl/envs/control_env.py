@@ -16,6 +16,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from sdec_trl.checks import check_int
 from sdec_trl.errors import NonFiniteError
 from sdec_trl.systems import ControlSystem, make_system
 
@@ -90,8 +91,7 @@ class ControlEnv(EnvBase):
             raise ValueError(
                 f"system must be a sdec_trl.ControlSystem, got {type(system).__name__}."
             )
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}.")
+        check_int("num_envs", num_envs)
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}.")
         device = torch.device("cpu") if device is None else torch.device(device)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
+
+from sdec_trl.checks import check_real
 
 __all__ = ["DiscountedResets"]
 
@@ -35,8 +35,7 @@ class DiscountedResets(Transform):
 
     def __init__(self, gamma: float, *, seed: int | None = None) -> None:
         super().__init__(in_keys=[], out_keys=[])
-        if not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0 and math.isfinite(gamma)):
-            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}.")
+        check_real("gamma", gamma, low=0.0, high=1.0, low_open=True, high_open=True)
         self.gamma = float(gamma)
         self.generator = torch.Generator()
         self.generator.manual_seed(

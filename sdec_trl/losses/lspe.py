@@ -29,6 +29,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
+from sdec_trl.checks import check_int, check_nonnegative, check_real
+
 __all__ = ["LSPELoss", "LSPESolution"]
 
 
@@ -140,17 +142,10 @@ class LSPELoss(LossModule):
         warn_ill_conditioned: bool = True,
     ) -> None:
         super().__init__()
-        if isinstance(num_features, bool) or not isinstance(num_features, int) or num_features < 1:
-            raise ValueError(f"num_features must be an integer >= 1, got {num_features!r}.")
-        if not (isinstance(gamma, (int, float)) and 0.0 <= gamma < 1.0):
-            raise ValueError(f"gamma must lie in [0, 1), got {gamma!r}.")
-        if not (isinstance(ridge, (int, float)) and math.isfinite(ridge) and ridge >= 0.0):
-            raise ValueError(f"ridge must be a finite number >= 0, got {ridge!r}.")
-        _check_iterations(num_iterations)
-        self.num_features = num_features
-        self.gamma = float(gamma)
-        self.ridge = float(ridge)
-        self.num_iterations = int(num_iterations)
+        self.num_features = check_int("num_features", num_features)
+        self.gamma = check_real("gamma", gamma, low=0.0, high=1.0, high_open=True)
+        self.ridge = check_nonnegative("ridge", ridge)
+        self.num_iterations = check_int("num_iterations", num_iterations)
         self.warn_ill_conditioned = bool(warn_ill_conditioned)
         shape = (*tuple(num_heads), num_features)
         self.weight = nn.Parameter(torch.zeros(shape, dtype=torch.float64))
@@ -217,7 +212,9 @@ class LSPELoss(LossModule):
             An :class:`LSPESolution`.
         """
         iterations = (
-            self.num_iterations if num_iterations is None else _check_iterations(num_iterations)
+            self.num_iterations
+            if num_iterations is None
+            else check_int("num_iterations", num_iterations)
         )
         phi, next_phi, reward, cont = self._data(tensordict)
         n = phi.shape[-2]
@@ -281,9 +278,3 @@ class LSPELoss(LossModule):
             self.weight.copy_(w)
             self.target_weight.copy_(w)
         return solution
-
-
-def _check_iterations(value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"num_iterations must be an integer >= 1, got {value!r}.")
-    return value

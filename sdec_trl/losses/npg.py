@@ -13,12 +13,11 @@ policy evaluation (:class:`~sdec_trl.losses.LSPELoss`) on fresh samples of ``pi_
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
+from sdec_trl.checks import check_positive
 from sdec_trl.losses.lspe import LSPELoss, LSPESolution
 from sdec_trl.modules.loglinear import LogLinearPolicy
 
@@ -62,15 +61,9 @@ class NaturalPolicyGradient(LossModule):
                 f"the evaluator's weight ({tuple(evaluator.weight.shape)}) must be one head of the "
                 f"policy's feature width {policy.theta.numel()}."
             )
-        if (
-            isinstance(step_size, bool)
-            or not isinstance(step_size, (int, float))
-            or not (math.isfinite(step_size) and step_size > 0)
-        ):
-            raise ValueError(f"step_size must be a positive finite number, got {step_size!r}.")
         self.policy = policy
         self.evaluator = evaluator
-        self.step_size = float(step_size)
+        self.step_size = check_positive("step_size", step_size)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator
         pass

@@ -38,6 +38,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.objectives import SACLoss
 from torchrl.objectives.utils import distance_loss
 
+from sdec_trl.checks import check_int
 from sdec_trl.modules.actor import tanh_normal_parts, tanh_normal_rsample
 
 __all__ = ["SpectralSACLoss"]
@@ -104,12 +105,7 @@ class SpectralSACLoss(SACLoss):
                 "qvalue_network must read [input_key, action_key] and write one value key, got "
                 f"in_keys={qvalue_network.in_keys}, out_keys={qvalue_network.out_keys}."
             )
-        if (
-            isinstance(num_qvalue_nets, bool)
-            or not isinstance(num_qvalue_nets, int)
-            or num_qvalue_nets < 1
-        ):
-            raise ValueError(f"num_qvalue_nets must be an integer >= 1, got {num_qvalue_nets!r}.")
+        check_int("num_qvalue_nets", num_qvalue_nets)
         if loss_function not in ("l2", "l1", "smooth_l1"):
             raise ValueError(
                 f"loss_function must be 'l2', 'l1' or 'smooth_l1', got {loss_function!r}."

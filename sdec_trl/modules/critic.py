@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from sdec_trl.checks import check_int, check_positive, check_real
 from sdec_trl.transforms import SpectralFeatures
 
 __all__ = ["SpectralCritic"]
@@ -84,19 +85,18 @@ class SpectralCritic(nn.Module):
             raise ValueError(
                 f"features must be a SpectralFeatures transform, got {type(features).__name__}."
             )
-        if not (isinstance(scale, (int, float)) and scale > 0):
-            raise ValueError(f"scale must be a positive number, got {scale!r}.")
-        if not (isinstance(reward_scale, (int, float)) and reward_scale > 0):
-            raise ValueError(f"reward_scale must be a positive number, got {reward_scale!r}.")
         self.features = features
         self.normalize = bool(normalize)
-        self.scale = float(scale)
-        self.reward_scale = float(reward_scale)
-        self.discount = float(features.system.gamma if discount is None else discount)
-        if not 0.0 < self.discount <= 1.0:
-            raise ValueError(f"discount must lie in (0, 1], got {self.discount!r}.")
-        if isinstance(heads, bool) or not isinstance(heads, int) or heads < 1:
-            raise ValueError(f"heads must be an integer >= 1, got {heads!r}.")
+        self.scale = check_positive("scale", scale)
+        self.reward_scale = check_positive("reward_scale", reward_scale)
+        self.discount = check_real(
+            "discount",
+            features.system.gamma if discount is None else discount,
+            low=0.0,
+            high=1.0,
+            low_open=True,
+        )
+        check_int("heads", heads)
         if features.num_features % heads:
             raise ValueError(
                 f"the {features.num_features} features do not split into {heads} equal blocks."

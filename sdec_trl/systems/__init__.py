@@ -5,8 +5,7 @@ The built-ins follow docs/systems.md exactly; :func:`make_system` builds one by 
 
 from __future__ import annotations
 
-import math
-
+from sdec_trl.checks import check_nonnegative
 from sdec_trl.systems.base import ControlSystem
 from sdec_trl.systems.cartpole import make_cartpole
 from sdec_trl.systems.pendubot import make_pendubot
@@ -42,13 +41,7 @@ def make_system(name: str, sigma: float = 0.0, **options) -> ControlSystem:
     """
     if not isinstance(name, str) or name not in SYSTEMS:
         raise ValueError(f"unknown system {name!r}; expected one of {sorted(SYSTEMS)}.")
-    if (
-        isinstance(sigma, bool)
-        or not isinstance(sigma, (int, float))
-        or not math.isfinite(sigma)
-        or sigma < 0
-    ):
-        raise ValueError(f"sigma must be a finite number >= 0, got {sigma!r}.")
+    check_nonnegative("sigma", sigma)
     try:
         return SYSTEMS[name](float(sigma), **options)
     except TypeError as err:

@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
+from sdec_trl.checks import check_int, check_positive, check_real
 from sdec_trl.systems._math import wrap_angle
 
 __all__ = ["ControlSystem"]
@@ -145,9 +146,8 @@ class ControlSystem:
     ) -> None:
         if not isinstance(name, str) or not name:
             raise ValueError(f"name must be a non-empty string, got {name!r}.")
-        for arg, value in (("state_dim", state_dim), ("action_dim", action_dim)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{arg} must be a positive integer, got {value!r}.")
+        check_int("state_dim", state_dim)
+        check_int("action_dim", action_dim)
         for arg, fn in (
             ("dynamics", dynamics),
             ("reward", reward),
@@ -158,12 +158,9 @@ class ControlSystem:
         for arg, fn in (("observe", observe), ("termination", termination)):
             if fn is not None and not callable(fn):
                 raise ValueError(f"{arg} must be callable or None, got {type(fn).__name__}.")
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}.")
-        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a positive finite number, got {dt!r}.")
-        if not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0):
-            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}.")
+        check_int("horizon", horizon)
+        check_positive("dt", dt)
+        check_real("gamma", gamma, low=0.0, high=1.0, low_open=True, high_open=True)
         if termination_reward is not None:
             if not math.isfinite(float(termination_reward)):
                 raise ValueError(f"termination_reward must be finite, got {termination_reward!r}.")

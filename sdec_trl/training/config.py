@@ -9,6 +9,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
+from sdec_trl.checks import (
+    check_int,
+    check_nonnegative,
+    check_positive,
+    check_positive_sequence,
+    check_real,
+)
+
 __all__ = [
     "FEATURES",
     "NPGConfig",
@@ -23,55 +31,21 @@ __all__ = [
 FEATURES = ("rff", "nystrom", "mlp")
 
 
-def _int_at_least(name: str, value, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
-
-
-def _positive_int(name: str, value) -> None:
-    _int_at_least(name, value, 1)
-
-
 def _check_features(config) -> None:
-    """The spectral-feature settings SAC and Algorithm 1 share."""
-    _positive_int("num_features", config.num_features)
-    if config.num_landmarks is not None:
-        _positive_int("num_landmarks", config.num_landmarks)
-        if config.num_landmarks < config.num_features:
-            raise ValueError(
-                f"num_landmarks ({config.num_landmarks}) must be >= num_features "
-                f"({config.num_features})."
-            )
-    _positive_float("bandwidth", config.bandwidth)
+    """The feature settings of SAC and Algorithm 1 that the config names in its own words.
+
+    ``num_features``, ``num_landmarks`` and ``bandwidth`` are checked by the feature
+    transforms when the trainer builds them (before anything is written to the run folder);
+    ``kernel_alpha`` and ``bandwidth_scales`` are config vocabulary (the transforms call them
+    ``alpha`` and ``coordinate_scale``), checked here so the message names the setting.
+    """
     if config.bandwidth_scales is not None:
-        scales = config.bandwidth_scales
-        if (
-            not isinstance(scales, (tuple, list))
-            or not scales
-            or not all(
-                isinstance(c, (int, float))
-                and not isinstance(c, bool)
-                and math.isfinite(c)
-                and c > 0
-                for c in scales
-            )
-        ):
-            raise ValueError(
-                f"bandwidth_scales must be positive finite numbers, one per coordinate of "
-                f"obs(f(s, a)), got {scales!r}."
-            )
-        config.bandwidth_scales = tuple(float(c) for c in scales)
-    if not 0.0 <= config.kernel_alpha < 1.0:
-        raise ValueError(f"kernel_alpha must lie in [0, 1), got {config.kernel_alpha!r}.")
-
-
-def _positive_float(name: str, value) -> None:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int, float))
-        or not (math.isfinite(value) and value > 0)
-    ):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}.")
+        config.bandwidth_scales = check_positive_sequence(
+            "bandwidth_scales",
+            config.bandwidth_scales,
+            what=", one per coordinate of obs(f(s, a))",
+        )
+    check_real("kernel_alpha", config.kernel_alpha, low=0.0, high=1.0, high_open=True)
 
 
 @dataclass
@@ -120,20 +94,13 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.system, str) or not self.system:
             raise ValueError(f"system must be a non-empty name, got {self.system!r}.")
-        if (
-            not isinstance(self.sigma, (int, float))
-            or not math.isfinite(self.sigma)
-            or self.sigma < 0
-        ):
-            raise ValueError(f"sigma must be a finite number >= 0, got {self.sigma!r}.")
-        _int_at_least("seed", self.seed, 0)
-        _int_at_least("eval_seed", self.eval_seed, 0)
+        check_int("seed", self.seed, 0)
+        check_int("eval_seed", self.eval_seed, 0)
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes"):
-            _positive_int(name, getattr(self, name))
-        _int_at_least("checkpoint_every", self.checkpoint_every, 0)
-        _positive_float("reward_scale", self.reward_scale)
-        if self.threads is not None:
-            _positive_int("threads", self.threads)
+            check_int(name, getattr(self, name))
+        check_int("checkpoint_every", self.checkpoint_every, 0)
+        check_positive("reward_scale", self.reward_scale)
+        check_int("threads", self.threads, optional=True)
         if self.terminate and self.system in ("pendulum", "cartpole"):
             raise ValueError(
                 f"terminate=True is the optional training termination of pendubot and "
@@ -271,7 +238,7 @@ class SACConfig(TrainConfig):
             "buffer_size",
             "steps_per_round",
         ):
-            _positive_int(name, getattr(self, name))
+            check_int(name, getattr(self, name))
         for name in (
             "feature_scale",
             "actor_lr",
@@ -280,10 +247,9 @@ class SACConfig(TrainConfig):
             "alpha_init",
             "updates_per_step",
         ):
-            _positive_float(name, getattr(self, name))
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"tau must lie in (0, 1], got {self.tau!r}.")
-        _int_at_least("warmup_steps", self.warmup_steps, 0)
+            check_positive(name, getattr(self, name))
+        check_real("tau", self.tau, low=0.0, high=1.0, low_open=True)
+        check_int("warmup_steps", self.warmup_steps, 0)
         self._check_some_update_runs()
 
     @property
@@ -376,14 +342,11 @@ class NPGConfig(TrainConfig):
             )
         _check_features(self)
         for name in ("lspe_iterations", "samples_per_iteration"):
-            _positive_int(name, getattr(self, name))
-        _int_at_least("action_resolution", self.action_resolution, 2)
-        _int_at_least("burn_in", self.burn_in, 0)
-        _positive_float("step_size", self.step_size)
-        if not (
-            isinstance(self.ridge, (int, float)) and math.isfinite(self.ridge) and self.ridge >= 0
-        ):
-            raise ValueError(f"ridge must be a finite number >= 0, got {self.ridge!r}.")
+            check_int(name, getattr(self, name))
+        check_int("action_resolution", self.action_resolution, 2)
+        check_int("burn_in", self.burn_in, 0)
+        check_positive("step_size", self.step_size)
+        check_nonnegative("ridge", self.ridge)
 
 
 _CONFIGS: dict[str, type[TrainConfig]] = {"sac": SACConfig, "npg": NPGConfig}

@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from sdec_trl.checks import check_int
 from sdec_trl.envs import ControlEnv
 from sdec_trl.errors import NonFiniteError
 from sdec_trl.systems import ControlSystem
@@ -97,11 +98,8 @@ def evaluate_policy(
         >>> result.num_episodes, result.mean < -500
         (10, True)
     """
-    if isinstance(num_episodes, bool) or not isinstance(num_episodes, int) or num_episodes < 1:
-        raise ValueError(f"num_episodes must be an integer >= 1, got {num_episodes!r}.")
-    steps = system.horizon if max_steps is None else int(max_steps)
-    if steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps!r}.")
+    check_int("num_episodes", num_episodes)
+    steps = system.horizon if max_steps is None else check_int("max_steps", max_steps)
     env = ControlEnv(system, num_envs=num_episodes, device=device, seed=seed)
     t0 = time.perf_counter()
     try:

@@ -21,6 +21,8 @@ import math
 
 import torch
 
+from sdec_trl.checks import check_positive, check_real
+
 Tensor = torch.Tensor
 
 __all__ = [
@@ -41,21 +43,12 @@ __all__ = [
 
 def check_alpha(alpha) -> float:
     """Validates the factorisation scale ``alpha`` in ``[0, 1)``."""
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0.0 <= alpha < 1.0:
-        raise ValueError(f"alpha must lie in [0, 1), got {alpha!r}.")
-    return float(alpha)
+    return check_real("alpha", alpha, low=0.0, high=1.0, high_open=True)
 
 
 def check_bandwidth(bandwidth) -> float:
     """Validates the kernel bandwidth (a positive finite number)."""
-    if (
-        isinstance(bandwidth, bool)
-        or not isinstance(bandwidth, (int, float))
-        or not math.isfinite(bandwidth)
-        or bandwidth <= 0
-    ):
-        raise ValueError(f"bandwidth must be a positive finite number, got {bandwidth!r}.")
-    return float(bandwidth)
+    return check_positive("bandwidth", bandwidth)
 
 
 def check_coordinate_scale(scale, dim: int) -> Tensor | None:

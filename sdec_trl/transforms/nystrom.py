@@ -6,6 +6,7 @@ import warnings
 
 import torch
 
+from sdec_trl.checks import check_real
 from sdec_trl.systems import ControlSystem
 from sdec_trl.transforms.kernels import feature_scale, k_alpha, sample_p_alpha, top_eigenpairs
 from sdec_trl.transforms.spectral import SpectralFeatures
@@ -119,8 +120,7 @@ class NystromFeatures(SpectralFeatures):
             )
         if eigenvalue_floor is None:
             eigenvalue_floor = 1e-7 if dtype == torch.float32 else 1e-12
-        if not 0.0 <= eigenvalue_floor < 1.0:
-            raise ValueError(f"eigenvalue_floor must lie in [0, 1), got {eigenvalue_floor!r}.")
+        check_real("eigenvalue_floor", eigenvalue_floor, low=0.0, high=1.0, high_open=True)
         self.num_landmarks = n
         self.landmark_distribution = "given" if landmarks is not None else landmark_distribution
         gram = self.gram(x, x)

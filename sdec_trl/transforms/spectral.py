@@ -15,6 +15,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from sdec_trl.checks import check_int
 from sdec_trl.systems import ControlSystem
 from sdec_trl.transforms.kernels import check_alpha, check_bandwidth, check_coordinate_scale
 
@@ -76,8 +77,7 @@ class SpectralFeatures(Transform):
             raise ValueError(
                 f"system must be a sdec_trl.ControlSystem, got {type(system).__name__}."
             )
-        if isinstance(num_features, bool) or not isinstance(num_features, int) or num_features < 1:
-            raise ValueError(f"num_features must be an integer >= 1, got {num_features!r}.")
+        check_int("num_features", num_features)
         in_keys = ["state", "action"] if in_keys is None else list(in_keys)
         out_keys = ["features"] if out_keys is None else list(out_keys)
         if len(in_keys) != 2:
