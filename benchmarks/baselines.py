@@ -19,7 +19,7 @@ import torch
 
 from sdec_trl import make_system
 from sdec_trl.baselines import CONTROLLERS, DEFAULT_OPTIONS, make_controller
-from sdec_trl.training import EVAL_EPISODES, evaluate_policy
+from sdec_trl.evaluation import EVAL_EPISODES, evaluate_policy
 
 SYSTEMS = ["pendulum", "pendubot", "cartpole", "quadrotor2d"]
 

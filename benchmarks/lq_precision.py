@@ -19,8 +19,9 @@ import torch
 
 from sdec_trl import ControlSystem, make_env
 from sdec_trl.baselines import make_controller
+from sdec_trl.evaluation import EVAL_SEED, evaluate_policy
 from sdec_trl.modules.actor import tanh_normal_parts
-from sdec_trl.training import EVAL_SEED, SACTrainer, evaluate_policy
+from sdec_trl.training import SACTrainer
 from sdec_trl.training.recipes import make_config
 
 DT = 0.1

@@ -15,7 +15,7 @@ import torch
 
 from sdec_trl import make_system
 from sdec_trl.baselines import make_controller
-from sdec_trl.training import evaluate_policy
+from sdec_trl.evaluation import evaluate_policy
 
 
 def main() -> None:

@@ -30,7 +30,7 @@ from sdec_trl import make_env
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
 from sdec_trl.training import SACConfig, SACTrainer
-from sdec_trl.training.update import FusedUpdate
+from sdec_trl.training.fused_update import FusedUpdate
 from sdec_trl.transforms import RandomFourierFeatures
 
 
@@ -57,7 +57,7 @@ def time_updates(loss, rb, batch, n, mode="eager") -> dict[str, float]:
     also absorb the compilation). ``mode``: ``"eager"``, ``"compiled"`` (the loss under
     torch.compile, then eager backward / Adam / SoftUpdate) or ``"fused"`` (one compiled
     FusedUpdate: its whole step is reported under "loss")."""
-    keys = loss.batch_keys if mode != "eager" else None
+    keys = loss.in_keys if mode != "eager" else None
     opt = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)
     updater = SoftUpdate(loss, tau=0.005)
     terms = ["loss_actor", "loss_qvalue", "loss_alpha"]

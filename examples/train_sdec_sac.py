@@ -21,9 +21,9 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 
 from sdec_trl import make_env
+from sdec_trl.evaluation import evaluate_policy
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import SpectralCritic, make_actor
-from sdec_trl.training import evaluate_policy
 from sdec_trl.transforms import RandomFourierFeatures
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -31,17 +31,24 @@ __all__ = ["build_parser", "main"]
 # flags with a name of their own (the rest are --field-name of the config dataclass)
 _ALIASES = {"total_steps": "--steps", "warmup_steps": "--warmup", "updates_per_step": "--utd"}
 _OPTIONAL_INT = {"num_landmarks", "threads"}
-_OPTIONAL_FLOATS = {"bandwidth_scales"}
+_OPTIONAL_FLOATS = {"bandwidth_scales", "landmark_low", "landmark_high"}
 
 
 def _algorithms() -> dict:
-    from sdec_trl.training import NPGConfig, NPGTrainer, SACConfig, SACTrainer
+    from sdec_trl.training.registry import ALGORITHMS, get_algorithm
 
-    return {"sac": (SACConfig, SACTrainer), "npg": (NPGConfig, NPGTrainer)}
+    get_algorithm("sac")  # loads the registered algorithms
+    return ALGORITHMS
 
 
 def _add_config_arguments(parser: argparse.ArgumentParser, config_classes) -> None:
-    """One flag per config field (the union over algorithms), defaults left to the dataclass."""
+    """One flag per config field (the union over algorithms), defaults left to the dataclass;
+    the help text is the field's own documentation (:func:`field_docs`)."""
+    from sdec_trl.training.config import field_docs
+
+    docs = {}
+    for cls in config_classes:
+        docs.update({k: v for k, v in field_docs(cls).items() if k not in docs})
     seen = set()
     for cls in config_classes:
         for f in dataclasses.fields(cls):
@@ -61,9 +68,8 @@ def _add_config_arguments(parser: argparse.ArgumentParser, config_classes) -> No
                 kwargs.update(nargs="+", type=float)
             else:
                 kwargs["type"] = type(default)
-            kwargs["help"] = "default: " + _defaults_help(f.name, config_classes)
-            if f.name == "system":
-                kwargs["choices"] = sorted(SYSTEMS)
+            doc = docs.get(f.name, "").replace("%", "%%")
+            kwargs["help"] = f"{doc} (default: {_defaults_help(f.name, config_classes)})"
             parser.add_argument(flag, **kwargs)
 
 
@@ -82,16 +88,9 @@ def _defaults_help(name: str, config_classes) -> str:
 
 # ---------------------------------------------------------------------------- train
 def _cmd_train(args: argparse.Namespace) -> int:
-    algorithms = _algorithms()
-    config_cls, trainer_cls = algorithms[args.algo]
-    names = {f.name for f in dataclasses.fields(config_cls)}
+    algorithm = _algorithms()[args.algo]
+    names = {f.name for f in dataclasses.fields(algorithm.config_class)}
     given = {k: v for k, v in vars(args).items() if k in names}
-    if args.critic == "mlp":
-        if given.get("features", "mlp") != "mlp":
-            raise ValueError(f"--critic mlp contradicts --features {given['features']}.")
-        given["features"] = "mlp"
-    elif args.critic == "spectral" and given.get("features") == "mlp":
-        raise ValueError("--critic spectral contradicts --features mlp.")
     other = sorted(
         k for k in vars(args) if k not in names and k in _all_config_fields() and k != "algo"
     )
@@ -101,7 +100,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     config = make_config(args.algo, **given)
     out = args.out or _default_run_dir(config)
-    trainer = trainer_cls(
+    trainer = algorithm.trainer_class(
         config, out, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
     )
     summary = trainer.train()
@@ -115,17 +114,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _all_config_fields() -> set[str]:
-    return {f.name for cls, _ in _algorithms().values() for f in dataclasses.fields(cls)}
+    return {f.name for a in _algorithms().values() for f in dataclasses.fields(a.config_class)}
 
 
 def _default_run_dir(config) -> str:
     kind = getattr(config, "features", "")
-    return f"runs/{config.algo}_{kind}_{config.system}_sigma{config.sigma:g}_seed{config.seed}"
+    system = config.system.replace(":", "_").replace(".", "_")
+    return f"runs/{config.algo}_{kind}_{system}_sigma{config.sigma:g}_seed{config.seed}"
 
 
 # ---------------------------------------------------------------------------- eval
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from sdec_trl.training import append_evaluation_row, evaluate_policy
+    from sdec_trl.evaluation import evaluate_policy
+    from sdec_trl.training import append_evaluation_row
 
     if (args.run_dir is None) == (args.controller is None):
         raise ValueError("give either RUN_DIR (a trained policy) or --controller NAME.")
@@ -134,9 +135,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise ValueError(f"--threads must be >= 1, got {args.threads}.")
         torch.set_num_threads(args.threads)
     if args.run_dir is not None:
-        policy, config, frames = _load_policy(args.run_dir, args.checkpoint)
+        from sdec_trl.training.registry import load_run_policy
+
+        policy, system, config, frames = load_run_policy(args.run_dir, args.checkpoint)
         sigma = config.sigma if args.sigma is None else args.sigma
-        system = make_system(config.system, sigma)
+        if sigma != config.sigma:
+            system = make_system(config.system, sigma)
         source = f"{config.algo}:{getattr(config, 'features', '')}"
         csv_path = Path(args.out) if args.out else Path(args.run_dir) / "evaluations.csv"
     else:
@@ -170,39 +174,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         },
     )
     return 0
-
-
-def _load_policy(run_dir, checkpoint=None):
-    from sdec_trl.training import RunDirectory, load_config
-    from sdec_trl.training.npg import make_npg_components
-    from sdec_trl.training.sac import make_sac_components
-
-    run = RunDirectory(run_dir)
-    if not run.config_path.exists():
-        raise ValueError(f"{run_dir} is not a run folder (no config.json).")
-    config = load_config(run.config_path)
-    if config.system not in SYSTEMS:
-        raise ValueError(
-            f"{run_dir} was trained on a user's system {config.system!r}: evaluate it from Python "
-            "with sdec_trl.training.evaluate_policy on that ControlSystem."
-        )
-    state = run.load_checkpoint(checkpoint)
-    if state["config"].differences(config):
-        raise ValueError(
-            f"the checkpoint does not belong to the run in {run_dir}: "
-            f"{state['config'].differences(config)}"
-        )
-    system = make_system(config.system, config.sigma)
-    if config.algo == "sac":
-        parts = make_sac_components(config, system)
-        parts["loss"].load_state_dict(state["algo"]["loss"])
-    elif config.algo == "npg":
-        parts = make_npg_components(config, system)
-        parts["actor"].load_state_dict(state["algo"]["actor"])
-    else:
-        raise ValueError(f"cannot evaluate runs of algorithm {config.algo!r}.")
-    policy = parts["actor"]
-    return policy, config, state["frames"]
 
 
 # ---------------------------------------------------------------------------- plot
@@ -271,6 +242,12 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+_SYSTEM_HELP = (
+    f"one of {', '.join(sorted(SYSTEMS))}, or a user's system as package.module:attribute "
+    "(a ControlSystem or a factory taking sigma=)"
+)
+
+
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     """Defaults in the help, the epilog (the recipe table) as written."""
 
@@ -292,25 +269,24 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train on a system with its per-system recipe; any flag overrides it.",
         epilog=recipes_help(),
     )
-    p.add_argument("--algo", default="sac", choices=sorted(_algorithms()))
+    p.add_argument(
+        "--algo",
+        default="sac",
+        choices=sorted(_algorithms()),
+        help="; ".join(f"{a.name}: {a.description}" for a in _algorithms().values()),
+    )
     p.add_argument("--out", default=None, help="run folder (default: runs/<algo>_<features>_...)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--critic",
-        choices=["spectral", "mlp"],
-        default=None,
-        help="'mlp' is the SAC baseline (same as --features mlp); 'spectral' keeps --features",
-    )
-    _add_config_arguments(p, [cls for cls, _ in _algorithms().values()])
+    _add_config_arguments(p, [a.config_class for a in _algorithms().values()])
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a saved policy or a model-based controller")
     p.add_argument("run_dir", nargs="?", default=None, help="a run folder of `sdec-trl train`")
     p.add_argument("--checkpoint", default=None, help="a checkpoint file (default: the run's)")
     p.add_argument("--controller", default=None, help="a baseline controller instead of a run")
-    p.add_argument("--system", default=None, choices=sorted(SYSTEMS))
+    p.add_argument("--system", default=None, help=_SYSTEM_HELP)
     p.add_argument("--sigma", type=float, default=None, help="noise level (default: the run's)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: fixed)")
@@ -341,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_systems)
 
     p = sub.add_parser("rollout", help="batched rollout of a random or zero policy")
-    p.add_argument("--system", default="pendulum", choices=sorted(SYSTEMS))
+    p.add_argument("--system", default="pendulum", help=_SYSTEM_HELP)
     p.add_argument("--sigma", type=float, default=0.0)
     p.add_argument("--num-envs", type=int, default=50)
     p.add_argument("--policy", choices=["random", "zero"], default="random")

@@ -38,7 +38,7 @@ def main(argv):
     args = argv[argv.index("--") + 1 :]
     from sdec_trl.envs import ControlEnv
     from sdec_trl.training import checkpoint
-    from sdec_trl.training.update import FusedUpdate
+    from sdec_trl.training.fused_update import FusedUpdate
 
     if where == "collect":
         ControlEnv._step = _after(n, ControlEnv._step)

@@ -12,9 +12,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from sdec_trl import make_env, make_system
 from sdec_trl.cli import main
 from sdec_trl.envs import DiscountedResets
+from sdec_trl.evaluation import evaluate_policy
 from sdec_trl.losses import LSPELoss, NaturalPolicyGradient
 from sdec_trl.modules import GridCategorical, LogLinearPolicy, action_grid, make_loglinear_actor
-from sdec_trl.training import NPGConfig, NPGTrainer, evaluate_policy, read_scalar
+from sdec_trl.training import NPGConfig, NPGTrainer, read_scalar
 from sdec_trl.transforms import RandomFourierFeatures
 
 

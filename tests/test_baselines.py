@@ -29,7 +29,7 @@ from sdec_trl.baselines import (
 )
 from sdec_trl.baselines.box_qp import box_qp
 from sdec_trl.baselines.expansion import expand_cost, linearize_dynamics
-from sdec_trl.training import evaluate_policy
+from sdec_trl.evaluation import evaluate_policy
 
 from .conftest import SYSTEM_NAMES
 

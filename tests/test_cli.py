@@ -29,8 +29,8 @@ def test_rollout_prints_return_statistics(capsys):
 def test_bad_input_is_a_clear_error(capsys):
     assert main(["rollout", "--system", "pendulum", "--sigma", "-1"]) == 2
     assert "sigma must be a finite number >= 0" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["rollout", "--system", "acrobot"])
+    assert main(["rollout", "--system", "acrobot"]) == 2
+    assert "unknown system 'acrobot'" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(shutil.which("sdec-trl") is None, reason="console script not installed")

@@ -5,7 +5,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from sdec_trl import make_system
-from sdec_trl.training import EVAL_EPISODES, evaluate_policy
+from sdec_trl.evaluation import EVAL_EPISODES, evaluate_policy
 
 
 def constant(value, width=1):
@@ -60,7 +60,8 @@ def test_return_stops_at_the_first_done():
 
 
 def test_training_evaluations_use_the_protocol_starts_unless_told_otherwise(tmp_path):
-    from sdec_trl.training import EVAL_SEED, SACConfig, SACTrainer, evaluate_policy
+    from sdec_trl.evaluation import EVAL_SEED, evaluate_policy
+    from sdec_trl.training import SACConfig, SACTrainer
 
     kw = dict(num_envs=4, warmup_steps=100, total_steps=200, eval_episodes=5, num_features=16,
               batch_size=16, actor_hidden=(16, 16), threads=1, compile=False)  # fmt: skip

@@ -7,11 +7,11 @@ import torch
 
 from sdec_trl import make_system
 from sdec_trl.cli import main
+from sdec_trl.evaluation import evaluate_policy
 from sdec_trl.training import (
     SACConfig,
     SACTrainer,
     TrainingDivergedError,
-    evaluate_policy,
     read_scalar,
 )
 
@@ -143,7 +143,8 @@ def test_target_critic_moves_every_target_update_every_updates(tmp_path):
 
 def test_config_validation():
     with pytest.raises(
-        ValueError, match=r"unknown features 'kernel'; expected one of \['rff', 'nystrom', 'mlp'\]"
+        ValueError,
+        match=r"unknown features 'kernel' for sac; expected one of \['rff', 'nystrom', 'mlp'\]",
     ):
         SACConfig(features="kernel")
     with pytest.raises(

@@ -10,7 +10,7 @@ from torchrl.objectives import SoftUpdate
 from sdec_trl import make_env
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
-from sdec_trl.training.update import FusedUpdate
+from sdec_trl.training.fused_update import FusedUpdate
 from sdec_trl.transforms import RandomFourierFeatures
 
 ENV = make_env("pendulum", num_envs=4, sigma=1.0, seed=0)

@@ -336,7 +336,7 @@ def make_controller(name: str, system: ControlSystem, **options) -> TensorDictMo
     Examples:
         >>> from sdec_trl import make_system
         >>> from sdec_trl.baselines import make_controller
-        >>> from sdec_trl.training import evaluate_policy
+        >>> from sdec_trl.evaluation import evaluate_policy
         >>> system = make_system("pendubot", sigma=1.0)
         >>> policy = make_controller("energy", system)
         >>> policy.in_keys, policy.out_keys

@@ -158,22 +158,20 @@ class SpectralSACLoss(SACLoss):
         )
 
     # ------------------------------------------------------------------ the losses
-    @property
-    def batch_keys(self) -> list:
-        """The keys :meth:`forward` reads (select them before a compiled call: fewer guards)."""
-        keys = self.tensor_keys
-        in_key, action_key = self.qvalue_network.in_keys
-        obs_key = self.actor_network.in_keys[0]
-        out = [obs_key, ("next", obs_key), in_key, ("next", in_key), action_key]
-        out += [("next", keys.reward), ("next", keys.terminated)]
-        return list(dict.fromkeys(out))
+    def _set_in_keys(self) -> None:
+        # SACLoss's keys, plus the critic's input at the next step (this forward embeds
+        # (s', a') through the critic's own input, e.g. the state, not the observation)
+        super()._set_in_keys()
+        in_key = self.qvalue_network.in_keys[0]
+        self._in_keys = sorted(set(self._in_keys) | {in_key, ("next", in_key)}, key=str)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
         if tensordict.ndim != 1:
             tensordict = tensordict.reshape(-1)
         critic = self.qvalue_network.module
-        in_key, action_key = self.qvalue_network.in_keys
+        in_key = self.qvalue_network.in_keys[0]
+        action_key = keys.action
         obs_key = self.actor_network.in_keys[0]
         batch = tensordict.batch_size[0]
 
@@ -211,6 +209,9 @@ class SpectralSACLoss(SACLoss):
         )
         loss_qvalue = distance_loss(q, target.expand_as(q), loss_function=self.loss_function)
         loss_qvalue = loss_qvalue.sum(0).mean()
+        q_detached = q.detach()
+        # the priority of each sample, as SACLoss writes it (the largest |TD error| over heads)
+        tensordict.set(keys.priority, (q_detached - target).abs().max(0)[0])
 
         # actor loss: a~ ~ pi(. | s) reparameterised, through f and r to the action, with the
         # critic parameters detached
@@ -223,7 +224,6 @@ class SpectralSACLoss(SACLoss):
         ).min(0)[0]
         loss_actor = (alpha * log_prob_pi - q_pi).mean()
         loss_alpha = self._alpha_loss(log_prob_pi.detach()).mean()
-        q_detached = q.detach()
         return TensorDict(
             {
                 "loss_actor": loss_actor,

@@ -1,4 +1,7 @@
-"""What the SAC pipeline and Algorithm 1 share: evaluation protocol, config, run folder, driver."""
+"""Training: the algorithms' configs and trainers, their registry, run folders and checkpoints.
+
+The evaluation protocol they share lives in :mod:`sdec_trl.evaluation`.
+"""
 
 from sdec_trl.training.checkpoint import CheckpointError
 from sdec_trl.training.config import (
@@ -9,25 +12,16 @@ from sdec_trl.training.config import (
     config_from_dict,
     load_config,
 )
-from sdec_trl.training.evaluation import (
-    EVAL_EPISODES,
-    EVAL_SEED,
-    EvaluationResult,
-    evaluate_policy,
-)
 from sdec_trl.training.npg import NPGTrainer, make_npg_components
+from sdec_trl.training.registry import ALGORITHMS, get_algorithm, load_run_policy
 from sdec_trl.training.run import RunDirectory, append_evaluation_row, read_scalar
 from sdec_trl.training.sac import SACTrainer, make_sac_components
 from sdec_trl.training.trainer import Trainer, TrainingDivergedError
-from sdec_trl.training.update import FusedUpdate
 
 __all__ = [
-    "EVAL_EPISODES",
-    "EVAL_SEED",
+    "ALGORITHMS",
     "FEATURES",
     "CheckpointError",
-    "EvaluationResult",
-    "FusedUpdate",
     "NPGConfig",
     "NPGTrainer",
     "RunDirectory",
@@ -38,8 +32,9 @@ __all__ = [
     "TrainingDivergedError",
     "append_evaluation_row",
     "config_from_dict",
-    "evaluate_policy",
+    "get_algorithm",
     "load_config",
+    "load_run_policy",
     "make_npg_components",
     "make_sac_components",
     "read_scalar",

@@ -33,6 +33,7 @@ def make_features(config, system, num_features: int | None = None):
             system,
             m,
             num_landmarks=config.num_landmarks or m,
+            box=config.landmark_box,
             **common,
         )
     for w in caught:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -19,33 +21,17 @@ from sdec_trl.checks import (
 
 __all__ = [
     "FEATURES",
+    "FeatureConfig",
     "NPGConfig",
     "SACConfig",
     "TrainConfig",
     "config_from_dict",
+    "field_docs",
     "load_config",
-    "register_config",
 ]
 
 #: Critic / feature kinds: the two spectral truncations and the MLP baseline.
 FEATURES = ("rff", "nystrom", "mlp")
-
-
-def _check_features(config) -> None:
-    """The feature settings of SAC and Algorithm 1 that the config names in its own words.
-
-    ``num_features``, ``num_landmarks`` and ``bandwidth`` are checked by the feature
-    transforms when the trainer builds them (before anything is written to the run folder);
-    ``kernel_alpha`` and ``bandwidth_scales`` are config vocabulary (the transforms call them
-    ``alpha`` and ``coordinate_scale``), checked here so the message names the setting.
-    """
-    if config.bandwidth_scales is not None:
-        config.bandwidth_scales = check_positive_sequence(
-            "bandwidth_scales",
-            config.bandwidth_scales,
-            what=", one per coordinate of obs(f(s, a))",
-        )
-    check_real("kernel_alpha", config.kernel_alpha, low=0.0, high=1.0, high_open=True)
 
 
 @dataclass
@@ -54,7 +40,9 @@ class TrainConfig:
 
     Attributes:
         system: a built-in system name (``pendulum``, ``pendubot``, ``cartpole``,
-            ``quadrotor2d``), or the ``name`` of a user's ControlSystem given to the trainer.
+            ``quadrotor2d``), a user's system as ``"package.module:attribute"`` (a
+            ControlSystem, or a factory called with ``sigma=``), or the ``name`` of a user's
+            ControlSystem given to the trainer.
         sigma: the noise level (``std = sigma * dt`` on the system's noisy coordinates).
         seed: the seed of everything random in the run (torch, environments, features).
         total_steps: environment steps (frames) to train for, over all parallel envs.
@@ -65,7 +53,6 @@ class TrainConfig:
             default. Tune settings with another one (validation starts), then report on the
             protocol's.
         checkpoint_every: frames between two checkpoints (0: at every evaluation only).
-        reward_scale: training-time reward multiplier (evaluation never scales).
         terminate: use the system's optional training-time failure termination.
         threads: torch intra-op threads (None: torch's default).
         device: torch device of the run.
@@ -86,7 +73,6 @@ class TrainConfig:
     eval_episodes: int = 50
     eval_seed: int = 20_231_124
     checkpoint_every: int = 0
-    reward_scale: float = 1.0
     terminate: bool = False
     threads: int | None = None
     device: str = "cpu"
@@ -99,7 +85,6 @@ class TrainConfig:
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes"):
             check_int(name, getattr(self, name))
         check_int("checkpoint_every", self.checkpoint_every, 0)
-        check_positive("reward_scale", self.reward_scale)
         check_int("threads", self.threads, optional=True)
         if self.terminate and self.system in ("pendulum", "cartpole"):
             raise ValueError(
@@ -126,32 +111,97 @@ class TrainConfig:
 
 
 @dataclass
-class SACConfig(TrainConfig):
-    """SDEC-SAC (the paper's practical SDEC) and its MLP-critic baseline.
-
-    Defaults follow the authors' settings where they serve (actor MLP 2x256, log-std in [-5, 2],
-    Adam 3e-4 for the critic and the temperature, initial temperature 0.1 learned with target
-    entropy ``-action_dim``, Polyak ``tau = 0.005``, two critic heads, bandwidth 1, the features
-    normalised by a LayerNorm with a learnable gain and scaled by 10: without it the linear head
-    plateaus about 8 points lower on the pendulum) and differ where this library's measurements
-    say so: ReLU rather than ELU in the actor (torch's CPU ELU goes through ``expm1`` and costs
-    0.3 ms of a 3.5 ms update, with the same learning curves), an actor learning rate of 1e-4
-    rather than 3e-4 (with 3e-4 the random-feature critic's policy lost its swing-up from some
-    starts in one seed of three for several evaluations, down to -400, also at the end of
-    training; with 1e-4, in two sets of three seeds at sigma = 1, one evaluation of one seed
-    fell to -264 and recovered at the next, the rest stayed above -185), batch 256 rather
-    than 1024, a 1000-step warm-up, a target update every step, and the whole update (loss,
-    gradients, Adam, Polyak averaging) compiled with ``torch.compile`` as one
-    :class:`~sdec_trl.training.update.FusedUpdate` (see benchmarks/RESULTS.md).
+class FeatureConfig:
+    """The spectral-feature settings SAC and Algorithm 1 share (a mixin of their configs).
 
     Attributes:
-        features: ``rff`` (random Fourier), ``nystrom`` or ``mlp`` (the SAC baseline critic).
-        num_features: spectral features ``m``.
-        num_landmarks: Nystrom landmarks (default: ``num_features``, the authors' choice).
-        bandwidth: kernel bandwidth.
+        features: the critic's features: ``rff`` (random Fourier), ``nystrom``, or (SAC only)
+            ``mlp``, the SAC baseline's MLP critic.
+        num_features: spectral features ``m`` (per critic head with ``independent_heads``).
+        num_landmarks: Nystrom landmarks (``None``: as many as features, the authors' choice).
+        bandwidth: the kernel bandwidth (the noise scale of the paper's lemmas).
         bandwidth_scales: per-coordinate multipliers of the bandwidth, one per coordinate of
             ``obs(f(s, a))`` (``None``: one bandwidth for all).
         kernel_alpha: the factorisation scale ``alpha`` of the features, in ``[0, 1)``.
+        landmark_low: lower corner of the box Nystrom landmarks are drawn from, one number per
+            coordinate of ``obs(f(s, a))`` (``None``: the system's observation box; a user's
+            system without one needs it).
+        landmark_high: upper corner of that box (given together with ``landmark_low``).
+    """
+
+    #: The feature kinds the algorithm accepts.
+    feature_kinds: ClassVar[tuple[str, ...]] = ("rff", "nystrom")
+
+    features: str = "rff"
+    num_features: int = 512
+    num_landmarks: int | None = None
+    bandwidth: float = 1.0
+    bandwidth_scales: tuple[float, ...] | None = None
+    kernel_alpha: float = 0.0
+    landmark_low: tuple[float, ...] | None = None
+    landmark_high: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.features not in self.feature_kinds:
+            raise ValueError(
+                f"unknown features {self.features!r} for {self.algo}; expected one of "
+                f"{list(self.feature_kinds)}."
+            )
+        # num_features, num_landmarks and bandwidth are checked by the feature transforms when
+        # the trainer builds them (before anything is written to the run folder);
+        # kernel_alpha and bandwidth_scales are this config's words for the transforms'
+        # alpha and coordinate_scale, checked here so the message names the setting
+        if self.bandwidth_scales is not None:
+            self.bandwidth_scales = check_positive_sequence(
+                "bandwidth_scales",
+                self.bandwidth_scales,
+                what=", one per coordinate of obs(f(s, a))",
+            )
+        check_real("kernel_alpha", self.kernel_alpha, low=0.0, high=1.0, high_open=True)
+        if (self.landmark_low is None) != (self.landmark_high is None):
+            raise ValueError("landmark_low and landmark_high must be given together.")
+        if self.landmark_low is not None:
+            for name in ("landmark_low", "landmark_high"):
+                value = getattr(self, name)
+                if not isinstance(value, (tuple, list)) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                    for v in value
+                ):
+                    raise ValueError(f"{name} must be finite numbers, got {value!r}.")
+                setattr(self, name, tuple(float(v) for v in value))
+            if len(self.landmark_low) != len(self.landmark_high) or not all(
+                lo < hi for lo, hi in zip(self.landmark_low, self.landmark_high)
+            ):
+                raise ValueError(
+                    "landmark_low and landmark_high must have the same length with low < high "
+                    f"everywhere, got {self.landmark_low!r} and {self.landmark_high!r}."
+                )
+
+    @property
+    def landmark_box(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+        """``(landmark_low, landmark_high)`` or ``None``."""
+        if self.landmark_low is None:
+            return None
+        return self.landmark_low, self.landmark_high
+
+
+@dataclass
+class SACConfig(FeatureConfig, TrainConfig):
+    """SDEC-SAC (the paper's practical SDEC) and its MLP-critic baseline.
+
+    Defaults follow the authors' settings (actor MLP 2x256 with log-std in [-5, 2], Adam 3e-4
+    for the critic and the temperature, initial temperature 0.1 learned with target entropy
+    ``-action_dim``, Polyak ``tau = 0.005``, two critic heads, bandwidth 1, the features
+    normalised by a LayerNorm with a learnable gain and scaled by 10) except where this
+    library measured better: a ReLU actor, an actor learning rate of 1e-4, batch 256, a
+    1000-step warm-up, a target update every step, and the whole update compiled as one graph
+    (benchmarks/RESULTS.md, "SDEC-SAC defaults", has the runs behind each choice). The
+    feature settings are those of :class:`FeatureConfig`.
+
+    Attributes:
+        reward_scale: training-time reward multiplier ``c``: the environment's rewards and
+            the critic's ``Q = c r + gamma (...)`` (the evaluation never scales).
         normalize: the authors' LayerNorm normalisation of the features.
         feature_scale: fixed multiplier of the (normalised) features.
         num_critics: heads of the clipped double-Q ensemble.
@@ -172,22 +222,16 @@ class SACConfig(TrainConfig):
         steps_per_round: env steps per env between two rounds of updates.
         updates_per_step: gradient updates per collected frame (the update-to-data ratio).
         compile: run each update (loss, gradients, Adam, the Polyak update) as one graph
-            compiled with ``torch.compile`` (:class:`~sdec_trl.training.update.FusedUpdate`):
-            about 1.9 times the updates per second of eager execution (benchmarks/RESULTS.md),
-            for a one-off compilation of about 3-6 s with torch's on-disk cache warm, 25 s
-            on a fresh machine; falls back to eager execution, with a warning, where
-            compilation fails.
+            compiled with ``torch.compile``, after a one-off compilation at the first update;
+            falls back to eager execution, with a warning, where compilation fails.
     """
 
     algo: ClassVar[str] = "sac"
 
+    feature_kinds: ClassVar[tuple[str, ...]] = FEATURES
+
     total_steps: int = 15_000
-    features: str = "rff"
-    num_features: int = 512
-    num_landmarks: int | None = None
-    bandwidth: float = 1.0
-    bandwidth_scales: tuple[float, ...] | None = None
-    kernel_alpha: float = 0.0
+    reward_scale: float = 1.0
     normalize: bool = True
     feature_scale: float = 10.0
     num_critics: int = 2
@@ -210,10 +254,6 @@ class SACConfig(TrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.features not in FEATURES:
-            raise ValueError(
-                f"unknown features {self.features!r}; expected one of {list(FEATURES)}."
-            )
         for name in ("critic_hidden", "actor_hidden"):
             widths = getattr(self, name)
             if (
@@ -225,7 +265,6 @@ class SACConfig(TrainConfig):
                     f"{name} must be one or more integer layer widths >= 1, got {widths!r}."
                 )
             setattr(self, name, tuple(int(h) for h in widths))
-        _check_features(self)
         if self.independent_heads and self.features != "rff":
             raise ValueError(
                 "independent_heads needs features='rff' (independent draws per head); Nystrom "
@@ -240,6 +279,7 @@ class SACConfig(TrainConfig):
         ):
             check_int(name, getattr(self, name))
         for name in (
+            "reward_scale",
             "feature_scale",
             "actor_lr",
             "critic_lr",
@@ -290,7 +330,7 @@ class SACConfig(TrainConfig):
 
 
 @dataclass
-class NPGConfig(TrainConfig):
+class NPGConfig(FeatureConfig, TrainConfig):
     """Algorithm 1 (SDEC as the paper states it): LSPE policy evaluation + natural policy gradient.
 
     Every iteration collects fresh samples of the current log-linear policy with
@@ -299,9 +339,6 @@ class NPGConfig(TrainConfig):
     ``theta += step_size * w``.
 
     Attributes:
-        features: ``rff`` or ``nystrom``.
-        num_features, num_landmarks, bandwidth, bandwidth_scales, kernel_alpha: the spectral
-            features (see :class:`SACConfig`).
         action_resolution: grid points per action dimension of the candidate actions.
         step_size: the NPG step ``eta``.
         lspe_iterations: ``T`` of Algorithm 1.
@@ -319,12 +356,6 @@ class NPGConfig(TrainConfig):
     num_envs: int = 100
     total_steps: int = 400_000
     eval_every: int = 20_000
-    features: str = "rff"
-    num_features: int = 512
-    num_landmarks: int | None = None
-    bandwidth: float = 1.0
-    bandwidth_scales: tuple[float, ...] | None = None
-    kernel_alpha: float = 0.0
     action_resolution: int = 21
     step_size: float = 0.05
     lspe_iterations: int = 300
@@ -336,11 +367,6 @@ class NPGConfig(TrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.features not in ("rff", "nystrom"):
-            raise ValueError(
-                f"unknown features {self.features!r} for Algorithm 1; expected 'rff' or 'nystrom'."
-            )
-        _check_features(self)
         for name in ("lspe_iterations", "samples_per_iteration"):
             check_int(name, getattr(self, name))
         check_int("action_resolution", self.action_resolution, 2)
@@ -349,13 +375,33 @@ class NPGConfig(TrainConfig):
         check_nonnegative("ridge", self.ridge)
 
 
-_CONFIGS: dict[str, type[TrainConfig]] = {"sac": SACConfig, "npg": NPGConfig}
-
-
-def register_config(cls: type[TrainConfig]) -> type[TrainConfig]:
-    """Registers a config class under its ``algo`` name (used when reading a run folder)."""
-    _CONFIGS[cls.algo] = cls
-    return cls
+def field_docs(cls: type) -> dict[str, str]:
+    """The documentation of each field of a config class, read from the ``Attributes:``
+    sections of its docstring and its bases' (one line per field; ``a, b: text`` documents
+    both). The CLI's ``--help`` is generated from it, so a field and its flag cannot drift.
+    """
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        text = inspect.getdoc(klass) if klass.__doc__ else None
+        if not text or "Attributes:" not in text:
+            continue
+        section = text.split("Attributes:", 1)[1].splitlines()
+        names, lines = None, []
+        for line in [*section, ""]:
+            entry = re.match(r"^    ([a-z_][a-z0-9_, ]*):(?: (.*))?$", line)
+            if entry or not line.startswith("    "):
+                if names:
+                    for name in names:
+                        docs[name] = " ".join(lines)
+                names, lines = None, []
+                if entry:
+                    names = [n.strip() for n in entry.group(1).split(",")]
+                    lines = [entry.group(2) or ""]
+                elif line.strip():
+                    break  # the next section
+            else:
+                lines.append(line.strip())
+    return {k: re.sub(r"``([^`]*)``", r"\1", v).strip() for k, v in docs.items()}
 
 
 def config_from_dict(data: dict[str, Any]) -> TrainConfig:
@@ -365,12 +411,14 @@ def config_from_dict(data: dict[str, Any]) -> TrainConfig:
             f"a stored config must be a JSON object of settings, got a {type(data).__name__}."
         )
     data = dict(data)
+    from sdec_trl.training.registry import get_algorithm
+
     algo = data.pop("algo", "sac")
-    if algo not in _CONFIGS:
-        raise ValueError(
-            f"unknown algorithm {algo!r} in the stored config; expected one of {sorted(_CONFIGS)}."
-        )
-    cls = _CONFIGS[algo]
+    cls = get_algorithm(algo, "in the stored config").config_class
+    if "reward_scale" in data and "reward_scale" not in {f.name for f in dataclasses.fields(cls)}:
+        # configs of 0.2 and earlier stored the (unused) reward_scale of Algorithm 1
+        if data.pop("reward_scale") != 1.0:
+            raise ValueError(f"the stored {algo} config scales rewards, which {algo} does not.")
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:

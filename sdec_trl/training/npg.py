@@ -22,13 +22,19 @@ from sdec_trl.losses import LSPELoss, NaturalPolicyGradient
 from sdec_trl.modules import action_grid, make_loglinear_actor
 from sdec_trl.training.components import make_features
 from sdec_trl.training.config import NPGConfig
+from sdec_trl.training.registry import Algorithm, register_algorithm
 from sdec_trl.training.trainer import Trainer
 
 __all__ = ["NPGTrainer", "make_npg_components"]
 
 
-def make_npg_components(config: NPGConfig, system) -> dict[str, Any]:
-    """The features, log-linear actor, LSPE and NPG modules of an Algorithm 1 run."""
+def make_npg_components(config: NPGConfig, system, device=None) -> dict[str, Any]:
+    """The features, log-linear actor, LSPE and NPG modules of an Algorithm 1 run.
+
+    ``device``: Algorithm 1 runs on the CPU; ``None`` or a CPU device.
+    """
+    if device is not None and torch.device(device).type != "cpu":
+        raise ValueError("the Algorithm 1 pipeline runs on the CPU (device='cpu').")
     features = make_features(config, system)
     actor = make_loglinear_actor(features, action_grid(system, config.action_resolution))
     lspe = LSPELoss(
@@ -128,3 +134,19 @@ class NPGTrainer(Trainer):
         if self.resets is not None:
             self.resets.generator.set_state(state["resets_rng"])
         self.iteration = int(state["iteration"])
+
+
+def _load_npg_policy(parts: dict[str, Any], algo_state: dict[str, Any]) -> None:
+    parts["actor"].load_state_dict(algo_state["actor"])
+
+
+register_algorithm(
+    Algorithm(
+        "npg",
+        NPGConfig,
+        NPGTrainer,
+        make_npg_components,
+        _load_npg_policy,
+        "Algorithm 1: least-squares policy evaluation + natural policy gradient",
+    )
+)

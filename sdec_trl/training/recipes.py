@@ -17,7 +17,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from sdec_trl.training.config import _CONFIGS, TrainConfig
+from sdec_trl.training.config import TrainConfig
+from sdec_trl.training.registry import get_algorithm
 
 __all__ = ["RECIPES", "make_config", "recipe", "recipes_help"]
 
@@ -84,9 +85,7 @@ def make_config(algo: str = "sac", **settings) -> TrainConfig:
         >>> make_config("sac", system="pendulum", num_features=64).num_features
         64
     """
-    if algo not in _CONFIGS:
-        raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(_CONFIGS)}.")
-    cls = _CONFIGS[algo]
+    cls = get_algorithm(algo).config_class
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(settings) - set(fields))
     if unknown:

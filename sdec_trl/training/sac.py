@@ -3,7 +3,7 @@
 ControlEnv (batched) -> Collector (warm-up with random actions) -> TensorDictReplayBuffer
 (LazyTensorStorage) -> SpectralSACLoss -> one Adam step for actor, critic and temperature ->
 the Polyak update of SoftUpdate's target critic (the last three as one compiled
-:class:`~sdec_trl.training.update.FusedUpdate`); the shared
+:class:`~sdec_trl.training.fused_update.FusedUpdate`, see :meth:`SACTrainer._update`); the shared
 :class:`~sdec_trl.training.trainer.Trainer` adds the evaluation protocol, CSV logs,
 checkpoints and the progress bar.
 """
@@ -25,14 +25,20 @@ from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
 from sdec_trl.training.checkpoint import load_replay_buffer_state, replay_buffer_state
 from sdec_trl.training.components import make_features
 from sdec_trl.training.config import SACConfig
+from sdec_trl.training.fused_update import FusedUpdate
+from sdec_trl.training.registry import Algorithm, register_algorithm
 from sdec_trl.training.trainer import Trainer
-from sdec_trl.training.update import FusedUpdate
 
 __all__ = ["SACTrainer", "make_sac_components"]
 
 
 def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any]:
-    """The actor, critic and loss of a SAC run (no environment): what ``eval`` also rebuilds."""
+    """The actor, critic and loss of a SAC run (no environment): what ``eval`` also rebuilds.
+
+    ``config.reward_scale`` acts in two places that must agree, both built here: the critic's
+    coefficient ``c`` of ``Q = c r + gamma (...)`` and the training environment's
+    ``RewardScaling`` transform (``"reward_transform"``, ``None`` when the scale is 1).
+    """
     actor = make_actor(
         system, hidden=config.actor_hidden, activation=config.actor_activation, device=device
     )
@@ -59,7 +65,10 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         loss_function="l2",
     )
     loss.make_value_estimator(gamma=system.gamma)
-    return {"actor": actor, "critic": qvalue, "loss": loss}
+    scaling = None
+    if config.reward_scale != 1.0:
+        scaling = RewardScaling(loc=0.0, scale=config.reward_scale)
+    return {"actor": actor, "critic": qvalue, "loss": loss, "reward_transform": scaling}
 
 
 class SACTrainer(Trainer):
@@ -88,11 +97,10 @@ class SACTrainer(Trainer):
         cfg, system, device = self.config, self.train_system, self.device
         base = ControlEnv(system, num_envs=cfg.num_envs, device=device, seed=cfg.seed)
         self.base_env = base
-        env = base
-        if cfg.reward_scale != 1.0:
-            env = TransformedEnv(base, RewardScaling(loc=0.0, scale=cfg.reward_scale))
-        self.env = env
         parts = make_sac_components(cfg, system, device=device)
+        scaling = parts["reward_transform"]
+        env = base if scaling is None else TransformedEnv(base, scaling)
+        self.env = env
         self.actor, self.critic, self.loss = parts["actor"], parts["critic"], parts["loss"]
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
         loss = self.loss
@@ -134,7 +142,16 @@ class SACTrainer(Trainer):
         return self.actor
 
     def _update(self, batch) -> torch.Tensor:
-        """One gradient step; returns the detached ``_TERMS`` (checked once per round)."""
+        """One gradient step; returns the detached ``_TERMS`` (checked once per round).
+
+        The whole path of one update: ``self._step`` (a compiled
+        :class:`~sdec_trl.training.fused_update.FusedUpdate`) calls
+        ``SpectralSACLoss.forward(batch)`` (losses/sac.py: the soft Bellman target, the critic,
+        actor and temperature losses), takes ``torch.autograd.grad`` of their sum over the
+        parameters of ``self.optimizer`` (actor, critic head, ``log_alpha``), applies Adam to
+        each in place, and, every ``target_update_every`` updates, moves the target critic
+        ``target <- target + tau (critic - target)`` (what ``SoftUpdate.step`` would do).
+        """
         every = self.config.target_update_every
         terms = self._step(batch, update_target=(self.num_updates + 1) % every == 0)
         self.num_updates += 1
@@ -154,7 +171,7 @@ class SACTrainer(Trainer):
         if n == 0:
             return {}
         # one draw of n minibatches (i.i.d. with replacement, as n separate draws would be)
-        samples = self.replay_buffer.sample(n * cfg.batch_size).select(*self.loss.batch_keys)
+        samples = self.replay_buffer.sample(n * cfg.batch_size).select(*self.loss.in_keys)
         samples = samples.reshape(n, cfg.batch_size)
         first = self.num_updates
         terms = torch.stack([self._update(samples[i]) for i in range(n)])  # [n, len(_TERMS)]
@@ -218,3 +235,19 @@ def _trainable(params) -> list[torch.nn.Parameter]:
         for p in params.values(True, True)
         if isinstance(p, torch.nn.Parameter) and p.requires_grad
     ]
+
+
+def _load_sac_policy(parts: dict[str, Any], algo_state: dict[str, Any]) -> None:
+    parts["loss"].load_state_dict(algo_state["loss"])
+
+
+register_algorithm(
+    Algorithm(
+        "sac",
+        SACConfig,
+        SACTrainer,
+        make_sac_components,
+        _load_sac_policy,
+        "SDEC-SAC: SAC with a critic linear in the spectral features (or the MLP baseline)",
+    )
+)

@@ -21,9 +21,9 @@ import torch
 from torchrl.record.loggers import CSVLogger
 
 from sdec_trl.errors import NonFiniteError
-from sdec_trl.systems import SYSTEMS, ControlSystem, make_system
+from sdec_trl.evaluation import EvaluationResult, evaluate_policy
+from sdec_trl.systems import SYSTEMS, ControlSystem, is_system_spec, make_system
 from sdec_trl.training.config import TrainConfig
-from sdec_trl.training.evaluation import EvaluationResult, evaluate_policy
 from sdec_trl.training.run import LOG_NAME, RunDirectory
 
 __all__ = ["Trainer", "TrainingDivergedError", "resolve_device"]
@@ -65,9 +65,12 @@ class Trainer:
         overwrite (bool, optional): replace the sdec-trl run in ``run_dir`` (only the files a
             run writes are removed; a folder that is not a run of this library is refused).
         progress (bool, optional): show a tqdm progress bar. Defaults to True.
-        system (ControlSystem, optional): a user's system to train on instead of the built-in
-            ``config.system`` (whose name it must carry); it brings its own noise, so
-            ``config.sigma`` and ``config.terminate`` must keep their defaults.
+        system (ControlSystem, optional): a user's system to train on instead of the one
+            ``config.system`` names (whose name it must carry); it brings its own noise, so
+            ``config.sigma`` and ``config.terminate`` must keep their defaults. A run trained
+            this way can be evaluated from Python only; give ``config.system`` as
+            ``"package.module:attribute"`` instead and ``sdec-trl eval RUN`` and ``--resume``
+            find the system again.
     """
 
     config_class: type[TrainConfig] = TrainConfig
@@ -87,10 +90,11 @@ class Trainer:
                 f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config).__name__}."
             )
         if system is None:
-            if config.system not in SYSTEMS:
+            if not is_system_spec(config.system):
                 raise ValueError(
-                    f"unknown system {config.system!r}; expected one of {sorted(SYSTEMS)}, or pass "
-                    "the ControlSystem itself (system=...)."
+                    f"unknown system {config.system!r}; expected one of {sorted(SYSTEMS)}, a "
+                    "user's system as 'package.module:attribute', or pass the ControlSystem "
+                    "itself (system=...)."
                 )
         else:
             if not isinstance(system, ControlSystem):

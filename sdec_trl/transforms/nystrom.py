@@ -183,7 +183,8 @@ class NystromFeatures(SpectralFeatures):
             if self.system.observation_low is None:
                 raise ValueError(
                     f"system {self.system.name!r} defines no observation box: pass box=(low, high) "
-                    "or landmarks."
+                    "or landmarks (for a trainer: the config's landmark_low and landmark_high, "
+                    "--landmark-low ... --landmark-high ... on the command line)."
                 )
             low, high = self.system.observation_low, self.system.observation_high
             what = f"system {self.system.name!r}'s observation box"

@@ -91,7 +91,7 @@ def evaluate_policy(
         >>> import torch
         >>> from tensordict.nn import TensorDictModule
         >>> from sdec_trl import make_system
-        >>> from sdec_trl.training import evaluate_policy
+        >>> from sdec_trl.evaluation import evaluate_policy
         >>> zero = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 1),
         ...                         in_keys=["observation"], out_keys=["action"])
         >>> result = evaluate_policy(zero, make_system("pendulum"), num_episodes=10)

@@ -1,22 +1,19 @@
 r"""One gradient step as one function: losses, gradients, Adam, Polyak averaging.
 
-The textbook TorchRL update is four calls::
+An implementation detail of the SAC trainer (:mod:`sdec_trl.training.sac`, whose
+``SACTrainer._update`` states the path of one update). The textbook TorchRL update is four
+calls::
 
     out = loss(batch)
     optimizer.zero_grad(); (out["loss_actor"] + ...).backward(); optimizer.step()
     target_updater.step()
 
-Each of them is cheap in arithmetic and dear in overhead at SAC's sizes on a CPU (batch 256, a
-2x256 actor, a linear critic head): the autograd engine and gradient accumulation, Adam's
-per-group Python (about 0.3 ms of a 3.5 ms update, for 0.08 ms of arithmetic), the Polyak
-loop, and a compiled loss that ends where ``backward`` begins. :class:`FusedUpdate` performs
-the same step as one function: ``torch.autograd.grad`` of the summed losses, Adam's update
-written out on the optimizer's own state tensors, and ``target <- target + tau (source -
-target)`` on the loss module's target parameters. Under ``torch.compile`` (with dynamo's
-``trace_autograd_ops``) that is a single graph, forward, backward and both updates, which
-inductor fuses: an SDEC-SAC update (m = 512, batch 256) runs 1.2-1.6 times faster than the
-compiled loss followed by the eager ``backward`` / ``Adam.step`` / ``SoftUpdate.step``, and
-5 times faster than TorchRL's stock ``SACLoss`` (``benchmarks/sac_throughput.py``).
+:class:`FusedUpdate` performs the same step as one function (:meth:`FusedUpdate._step`):
+``torch.autograd.grad`` of the summed losses, Adam's update written out on the optimizer's own
+state tensors (:func:`_adam`), and ``target <- target + tau (source - target)`` on the loss
+module's target parameters. Under ``torch.compile`` (with dynamo's ``trace_autograd_ops``)
+that is a single graph, forward, backward and both updates, which inductor fuses; what that
+gains is measured by ``benchmarks/sac_throughput.py`` (benchmarks/RESULTS.md).
 
 The arithmetic is Adam's (Kingma and Ba 2015) exactly as :class:`torch.optim.Adam` states it
 (``amsgrad=False``, no weight decay), with the optimizer's hyper-parameters read at each call
@@ -69,7 +66,7 @@ class FusedUpdate:
         >>> from sdec_trl import make_env
         >>> from sdec_trl.losses import SpectralSACLoss
         >>> from sdec_trl.modules import SpectralCritic, make_actor
-        >>> from sdec_trl.training import FusedUpdate
+        >>> from sdec_trl.training.fused_update import FusedUpdate
         >>> from sdec_trl.transforms import RandomFourierFeatures
         >>> env = make_env("pendulum", num_envs=8, seed=0)
         >>> critic = TensorDictModule(
