@@ -272,3 +272,28 @@ def test_independent_heads_read_their_own_feature_block():
 
     with pytest.raises(ValueError, match="independent_heads needs features='rff'"):
         SACConfig(features="nystrom", independent_heads=True)
+
+
+def test_td_error_in_keys_and_action_key_are_sacloss_s():
+    """The priority is written as SACLoss writes it, the in_keys are SACLoss's (plus the
+    critic's input at s'), and the action is read from tensor_keys.action."""
+    loss = spectral_loss()
+    data = batch()  # one batch (the env's generator moves on between calls)
+    td, ref_td = data.clone(), data.clone()
+    torch.manual_seed(5)
+    loss(td)
+    ours = td.get("td_error").clone()
+    torch.manual_seed(5)
+    SACLoss.forward(loss, ref_td)
+    torch.testing.assert_close(ours, ref_td.get("td_error").reshape(ours.shape))
+    keys = set(loss.in_keys)
+    assert {"action", "observation", "state", ("next", "state"), ("next", "observation")} <= keys
+    assert {("next", "reward"), ("next", "terminated")} <= keys
+    td = batch()
+    torch.manual_seed(0)
+    expected = loss(td.clone())["loss_qvalue"]
+    td.rename_key_("action", "u")
+    loss.set_keys(action="u")
+    assert "u" in loss.in_keys
+    torch.manual_seed(0)
+    torch.testing.assert_close(loss(td)["loss_qvalue"], expected)
