@@ -22,6 +22,8 @@ def _missing(module: str) -> bool:
 _MISSING = [
     m for m in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python") if _missing(m)
 ]
+if _MISSING and os.environ.get("CI"):  # CI installs the test extra, which brings the toolchain
+    raise ImportError(f"CI without the docs toolchain: {_MISSING} missing")
 pytestmark = pytest.mark.skipif(
     bool(_MISSING),
     reason=f"the docs toolchain is not installed ({', '.join(_MISSING)} missing): "

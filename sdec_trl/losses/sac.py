@@ -19,12 +19,12 @@ entropy (``-action_dim`` by default).
 What is reused and what differs. SACLoss provides the parameters (functional actor, the
 ``num_qvalue_nets`` critic copies and their targets), the temperature ``log_alpha`` and its
 bounds, the target entropy, the keys (:meth:`set_keys`), the discount of the value estimator
-(``make_value_estimator(gamma=...)``) and the output format. Its ``forward`` costs about 6 ms
-per update here (batch 256): tensordict copies, ``to_module`` swaps, distribution objects and a
-``vmap`` over the critic copies that recomputes the features per head. This class's
-:meth:`forward` computes the same three losses from the same parameters in a fraction of that:
-the target actor pass without a graph, the features of each batch once for all heads (the
-heads share them), plain tensors throughout. ``SACLoss.forward(loss, td)`` still works on this
+(``make_value_estimator(gamma=...)``), the output format, the ``in_keys`` (SACLoss's, plus the
+critic's input at ``s'``), and the ``td_error`` priority written into the batch. This class's
+:meth:`forward` computes the same three losses from the same parameters without SACLoss's
+tensordict copies, ``to_module`` swaps, distribution objects and ``vmap`` over the critic
+copies: the target actor pass without a graph, the features of each batch once for all heads,
+plain tensors throughout (what that saves: benchmarks/RESULTS.md). ``SACLoss.forward(loss, td)`` still works on this
 object and gives the same numbers for the same random draws (the tests check it).
 """
 

@@ -196,7 +196,8 @@ class SACConfig(FeatureConfig, TrainConfig):
     normalised by a LayerNorm with a learnable gain and scaled by 10) except where this
     library measured better: a ReLU actor, an actor learning rate of 1e-4, batch 256, a
     1000-step warm-up, a target update every step, and the whole update compiled as one graph
-    (benchmarks/RESULTS.md, "SDEC-SAC defaults", has the runs behind each choice). The
+    (benchmarks/RESULTS.md, "SDEC-SAC defaults: why each differs from the authors'", has the
+    runs behind each choice). The
     feature settings are those of :class:`FeatureConfig`.
 
     Attributes:
