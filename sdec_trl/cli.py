@@ -35,9 +35,8 @@ _OPTIONAL_FLOATS = {"bandwidth_scales", "landmark_low", "landmark_high"}
 
 
 def _algorithms() -> dict:
-    from sdec_trl.training.registry import ALGORITHMS, get_algorithm
+    from sdec_trl.training import ALGORITHMS  # importing the package registers them
 
-    get_algorithm("sac")  # loads the registered algorithms
     return ALGORITHMS
 
 

@@ -106,9 +106,7 @@ def evaluate_policy(
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(steps, policy, break_when_any_done=False, auto_reset=True)
     except NonFiniteError as err:
-        raise NonFiniteError(
-            f"during evaluation: {err}", function=err.function, phase="evaluation"
-        ) from None
+        raise NonFiniteError(str(err), function=err.function, phase="evaluation") from None
     seconds = time.perf_counter() - t0
     reward = rollout.get(("next", "reward"))[..., 0].to(torch.float64)
     done = rollout.get(("next", "done"))[..., 0]
@@ -118,7 +116,7 @@ def evaluate_policy(
     returns = (reward * alive).sum(1)
     if not bool(torch.isfinite(returns).all()):
         raise NonFiniteError(
-            "during evaluation: the returns are not finite; check the policy's actions.",
+            "the evaluation returns are not finite; check the policy's actions.",
             function="policy",
             phase="evaluation",
         )

@@ -99,18 +99,10 @@ def test_nystrom_on_a_system_without_an_observation_box(user_module, tmp_path, c
     assert main(["eval", str(run), "--episodes", "2"]) == 0
 
 
-def test_a_run_of_a_system_given_from_python_says_how_to_evaluate_it(tmp_path, capsys):
-    import importlib
-    import sys
-
+def test_a_run_of_a_system_given_from_python_says_how_to_evaluate_it(user_module, tmp_path, capsys):
     from sdec_trl.training import SACConfig, SACTrainer
 
-    sys.path.insert(0, str(tmp_path))
-    (tmp_path / "py_systems.py").write_text(MODULE)
-    try:
-        system = importlib.import_module("py_systems").mass(0.0)
-    finally:
-        sys.path.remove(str(tmp_path))
+    system = make_system(f"{user_module}:mass")  # handed to the trainer as an object
     config = SACConfig(
         system="mass", total_steps=400, warmup_steps=200, num_envs=4, eval_every=400,
         eval_episodes=2, num_features=32, batch_size=32, actor_hidden=(32, 32), threads=1,
@@ -119,3 +111,20 @@ def test_a_run_of_a_system_given_from_python_says_how_to_evaluate_it(tmp_path, c
     SACTrainer(config, tmp_path / "py", system=system, progress=False).train()
     assert main(["eval", str(tmp_path / "py")]) == 2
     assert "--system package.module:attribute" in capsys.readouterr().err
+
+
+def test_the_landmark_box_is_checked_when_the_config_is_built():
+    from sdec_trl.training import SACConfig
+
+    box = SACConfig(landmark_low=[-1, -2], landmark_high=(1, 2))
+    assert box.landmark_box == ((-1.0, -2.0), (1.0, 2.0))  # tuples of floats, JSON-stable
+    cases = [
+        (dict(landmark_low=(0.0,)), "must be given together"),
+        (dict(landmark_low=(0.0, float("nan")), landmark_high=(1.0, 1.0)), r"landmark_low\[1\]"),
+        (dict(landmark_low=3, landmark_high=4), "landmark_low must be a sequence"),
+        (dict(landmark_low=(0.0, 1.0), landmark_high=(1.0, 1.0)), "low < high everywhere"),
+        (dict(landmark_low=(0.0,), landmark_high=(1.0, 1.0)), "the same length"),
+    ]
+    for settings, message in cases:
+        with pytest.raises(ValueError, match=message):
+            SACConfig(**settings)

@@ -262,32 +262,14 @@ def _make_energy(
     return TensorDictModule(switch, in_keys=["state"], out_keys=["action"])
 
 
-def _make_cem_mpc(
-    system: ControlSystem,
-    *,
-    horizon: int = 50,
-    samples: int = 256,
-    iterations: int = 4,
-    elites: int = 32,
-    init_std: float = 0.5,
-    min_std: float = 0.02,
-    momentum: float = 0.1,
-    noise_correlation: float = 0.5,
-    seed: int = 0,
-) -> TensorDictModule:
-    module = CrossEntropyMPC(
-        system,
-        horizon=horizon,
-        samples=samples,
-        iterations=iterations,
-        elites=elites,
-        init_std=init_std,
-        min_std=min_std,
-        momentum=momentum,
-        noise_correlation=noise_correlation,
-        seed=seed,
-    )
+def _make_cem_mpc(system: ControlSystem, **options) -> TensorDictModule:
+    module = CrossEntropyMPC(system, **options)
     return TensorDictModule(module, in_keys=["state", "episode_step"], out_keys=["action"])
+
+
+# make_controller reads a factory's keyword-only options from its signature: this one's are
+# CrossEntropyMPC's, declared there once
+_make_cem_mpc.__signature__ = inspect.signature(CrossEntropyMPC)
 
 
 #: The registry of controllers: name -> factory ``(system, **options) -> TensorDictModule``.

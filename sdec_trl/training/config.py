@@ -164,12 +164,10 @@ class FeatureConfig:
         if self.landmark_low is not None:
             for name in ("landmark_low", "landmark_high"):
                 value = getattr(self, name)
-                if not isinstance(value, (tuple, list)) or not all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                    for v in value
-                ):
-                    raise ValueError(f"{name} must be finite numbers, got {value!r}.")
-                setattr(self, name, tuple(float(v) for v in value))
+                if not isinstance(value, (tuple, list)):
+                    raise ValueError(f"{name} must be a sequence of numbers, got {value!r}.")
+                values = (check_real(f"{name}[{i}]", v) for i, v in enumerate(value))
+                setattr(self, name, tuple(values))
             if len(self.landmark_low) != len(self.landmark_high) or not all(
                 lo < hi for lo, hi in zip(self.landmark_low, self.landmark_high)
             ):
