@@ -188,3 +188,16 @@ def test_angle_coordinates_of_the_builtins(name, angles):
     y[other] += 2 * math.pi
     err = system.state_error(y, system.target_state)
     assert err[other].item() == pytest.approx(2 * math.pi)
+
+
+def test_failure_step_replaces_the_reward_only_where_the_next_state_fails():
+    cartpole = make_system("cartpole")  # a termination with a termination reward
+    assert cartpole.termination_reward is not None
+    next_state = torch.zeros(3, cartpole.state_dim)
+    next_state[1, 0] = 10.0  # far off the track: a failure
+    reward, failed = cartpole.failure_step(torch.tensor([-1.0, -2.0, -3.0]), next_state)
+    assert failed.tolist() == [False, True, False]
+    assert reward.tolist() == [-1.0, cartpole.termination_reward, -3.0]
+    pendulum = make_system("pendulum")  # no termination: nothing changes
+    reward, failed = pendulum.failure_step(torch.tensor([-1.0]), torch.full((1, 2), 10.0))
+    assert reward.tolist() == [-1.0] and failed.tolist() == [False]

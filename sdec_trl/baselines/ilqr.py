@@ -240,14 +240,12 @@ class ILQR:
         system has one) and ends the episode: later steps and the terminal cost count zero.
         """
         system = self.system
-        cost = -system.reward(x, u)
+        reward = system.reward(x, u)
         x_next = system.dynamics(x, u)
         if alive is None:
-            return cost, x_next, None
-        failed = system.is_failure(x_next)
-        if system.termination_reward is not None:
-            cost = torch.where(failed, cost.new_tensor(-system.termination_reward), cost)
-        cost = torch.where(alive, cost, torch.zeros_like(cost))
+            return -reward, x_next, None
+        reward, failed = system.failure_step(reward, x_next)
+        cost = torch.where(alive, -reward, torch.zeros_like(reward))
         return cost, x_next, alive & ~failed
 
     def _alive0(self, like: Tensor) -> Tensor | None:

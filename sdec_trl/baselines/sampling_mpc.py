@@ -93,10 +93,8 @@ class CrossEntropyMPC(nn.Module):
         self.elites = check_int("elites", elites)
         if self.elites > self.samples:
             raise ValueError(f"elites ({elites}) must not exceed samples ({samples}).")
-        for name, value in (("init_std", init_std), ("min_std", min_std)):
-            check_positive(name, value)
-        self.init_std = float(init_std)
-        self.min_std = float(min_std)
+        self.init_std = check_positive("init_std", init_std)
+        self.min_std = check_positive("min_std", min_std)
         self.momentum = check_real("momentum", momentum, low=0.0, high=1.0, high_open=True)
         self.noise_correlation = check_real(
             "noise_correlation", noise_correlation, low=0.0, high=1.0, high_open=True
@@ -122,9 +120,7 @@ class CrossEntropyMPC(nn.Module):
             r = system.reward(x, u)
             x = system.dynamics(x, u)
             if system.has_termination:
-                failed = system.is_failure(x)
-                if system.termination_reward is not None:
-                    r = torch.where(failed, r.new_tensor(system.termination_reward), r)
+                r, failed = system.failure_step(r, x)
                 total = total + torch.where(alive, r, torch.zeros_like(r))
                 alive = alive & ~failed
             else:

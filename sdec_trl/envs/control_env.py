@@ -102,7 +102,6 @@ class ControlEnv(EnvBase):
         self.check_finite = check_finite
         self._noise_std = system.noise_std.to(device=device, dtype=dtype)
         self._noisy = bool((system.noise_std > 0).any())
-        self._termination_reward = system.termination_reward
         self._make_specs()
         if seed is None:
             seed = int(torch.randint(2**62, ()).item())
@@ -202,9 +201,7 @@ class ControlEnv(EnvBase):
                 next_state.shape, generator=self.rng, device=self.device, dtype=self.dtype
             )
             next_state = next_state + noise * self._noise_std
-        terminated = system.is_failure(next_state)
-        if self._termination_reward is not None:
-            reward = torch.where(terminated, reward.new_tensor(self._termination_reward), reward)
+        reward, terminated = system.failure_step(reward, next_state)
         if self.check_finite:
             self._check_step(next_state, reward, action)
         step_count = tensordict.get("episode_step") + 1

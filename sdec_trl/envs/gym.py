@@ -115,7 +115,7 @@ class ControlSystemGymEnv(gym.Env):
                 f"action must have {self.system.action_dim} entries, got shape {np.shape(action)}."
             )
         s = self._state[None]
-        reward = float(self.system.reward(s, a)[0])
+        reward = self.system.reward(s, a)
         nxt = self.system.dynamics(s, a)[0]
         if bool((self._noise_std > 0).any()):
             nxt = (
@@ -126,9 +126,8 @@ class ControlSystemGymEnv(gym.Env):
                 f"the next state of system {self.system.name!r} is not finite: {nxt.tolist()}.",
                 function="dynamics",
             )
-        terminated = bool(self.system.is_failure(nxt[None])[0])
-        if terminated and self.system.termination_reward is not None:
-            reward = self.system.termination_reward
+        reward, failed = self.system.failure_step(reward, nxt[None])
+        reward, terminated = float(reward[0]), bool(failed[0])
         if not math.isfinite(reward):
             raise NonFiniteError(
                 f"the reward of system {self.system.name!r} is not finite ({reward}) at state "

@@ -386,6 +386,18 @@ class ControlSystem:
             return torch.zeros(state.shape[:-1], dtype=torch.bool, device=state.device)
         return self._termination(state)
 
+    def failure_step(self, reward: Tensor, next_state: Tensor) -> tuple[Tensor, Tensor]:
+        """A step's failure semantics, as every rollout of the library counts it.
+
+        Returns ``(reward, failed)``: ``failed = is_failure(next_state)``, and the step's
+        ``reward`` replaced by ``termination_reward`` where it failed (when the system has one).
+        The env, the gymnasium adapter and the model-based planners all use this one rule.
+        """
+        failed = self.is_failure(next_state)
+        if self.termination_reward is not None:
+            reward = torch.where(failed, reward.new_tensor(self.termination_reward), reward)
+        return reward, failed
+
     def sample_initial_state(
         self,
         batch_size: int,
