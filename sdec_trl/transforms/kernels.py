@@ -21,7 +21,7 @@ import math
 
 import torch
 
-from sdec_trl.checks import check_positive, check_real
+from sdec_trl.checks import check_positive, check_positive_sequence, check_real
 
 Tensor = torch.Tensor
 
@@ -52,23 +52,20 @@ def check_bandwidth(bandwidth) -> float:
 
 
 def check_coordinate_scale(scale, dim: int) -> Tensor | None:
-    """Validates per-coordinate bandwidth multipliers: ``None`` or ``dim`` positive finite numbers."""
+    """Validates per-coordinate bandwidth multipliers: ``None`` or ``dim`` positive finite numbers
+    (a sequence, or a tensor / array of any shape with ``dim`` entries); float64."""
     if scale is None:
         return None
-    try:
-        values = torch.as_tensor(scale, dtype=torch.float64).reshape(-1)
-    except (TypeError, ValueError, RuntimeError):
-        values = None
-    if (
-        values is None
-        or values.numel() != dim
-        or not bool((torch.isfinite(values) & (values > 0)).all())
-    ):
-        raise ValueError(
-            f"coordinate_scale must be {dim} positive finite numbers (one per coordinate of "
-            f"obs(f(s, a))), got {scale!r}."
-        )
-    return values
+    values = scale
+    if not isinstance(scale, (list, tuple)):
+        try:
+            values = torch.as_tensor(scale, dtype=torch.float64).reshape(-1).tolist()
+        except (TypeError, ValueError, RuntimeError):
+            pass  # refused below, with the value as given
+    values = check_positive_sequence(
+        "coordinate_scale", values, dim, what=" (one per coordinate of obs(f(s, a)))"
+    )
+    return torch.tensor(values, dtype=torch.float64)
 
 
 def needs_graph(*tensors: Tensor) -> bool:
