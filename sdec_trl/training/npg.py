@@ -92,6 +92,10 @@ class NPGTrainer(Trainer):
     def policy(self):
         return self.actor
 
+    @property
+    def updates(self) -> int:
+        return self.iteration
+
     @torch.no_grad()
     def samples(self):
         """One batch of fresh samples of ``pi_k`` with ``phi(s, a)``, ``a' ~ pi_k(s')``, ``phi(s', a')``."""

@@ -141,6 +141,10 @@ class SACTrainer(Trainer):
     def policy(self):
         return self.actor
 
+    @property
+    def updates(self) -> int:
+        return self.num_updates
+
     def _update(self, batch) -> torch.Tensor:
         """One gradient step; returns the detached ``_TERMS`` (checked once per round).
 

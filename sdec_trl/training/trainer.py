@@ -154,6 +154,11 @@ class Trainer:
         """The module the evaluation protocol runs (deterministic mode)."""
         raise NotImplementedError
 
+    @property
+    def updates(self) -> int:
+        """Optimisation steps so far (SAC: gradient updates; Algorithm 1: NPG iterations)."""
+        raise NotImplementedError
+
     def algo_state_dict(self) -> dict[str, Any]:
         """Everything the algorithm needs to resume exactly."""
         raise NotImplementedError
@@ -303,7 +308,7 @@ class Trainer:
             "eval_s": self.eval_seconds,
             "final_return_mean": last.get("mean", math.nan),
             "final_return_std": last.get("std", math.nan),
-            "updates": getattr(self, "num_updates", getattr(self, "iteration", None)),
+            "updates": self.updates,
             "evaluations": list(self.evaluations),
         }
 
