@@ -41,8 +41,9 @@ def test_feature_settings_are_declared_once():
     shared = {f.name for f in dataclasses.fields(FeatureConfig)}
     for cls in (SACConfig, NPGConfig):
         assert issubclass(cls, FeatureConfig)
-        own = {f.name for f in dataclasses.fields(cls)} - shared
-        assert not own & shared
+        assert shared <= {f.name for f in dataclasses.fields(cls)}
+        # not declared again in the algorithm's own class body
+        assert not set(vars(cls).get("__annotations__", {})) & shared, cls.__name__
     assert "reward_scale" in {f.name for f in dataclasses.fields(SACConfig)}
     assert "reward_scale" not in {f.name for f in dataclasses.fields(NPGConfig)}
     with pytest.raises(ValueError, match="unknown features 'mlp' for npg"):
