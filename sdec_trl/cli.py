@@ -31,7 +31,7 @@ __all__ = ["build_parser", "main"]
 # flags with a name of their own (the rest are --field-name of the config dataclass)
 _ALIASES = {"total_steps": "--steps", "warmup_steps": "--warmup", "updates_per_step": "--utd"}
 _OPTIONAL_INT = {"num_landmarks", "threads"}
-_OPTIONAL_FLOATS = {"bandwidth_scales", "landmark_low", "landmark_high"}
+_OPTIONAL_FLOATS = {"bandwidth_scales", "landmark_low", "landmark_high", "cost_obs_weights"}
 
 
 def _algorithms() -> dict:
@@ -117,9 +117,10 @@ def _all_config_fields() -> set[str]:
 
 
 def _default_run_dir(config) -> str:
-    kind = getattr(config, "features", "")
+    kind = getattr(config, "features", None)
+    method = config.algo if kind is None else f"{config.algo}_{kind}"
     system = config.system.replace(":", "_").replace(".", "_")
-    return f"runs/{config.algo}_{kind}_{system}_sigma{config.sigma:g}_seed{config.seed}"
+    return f"runs/{method}_{system}_sigma{config.sigma:g}_seed{config.seed}"
 
 
 # ---------------------------------------------------------------------------- eval

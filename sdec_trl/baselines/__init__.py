@@ -20,6 +20,11 @@ cem-mpc    receding-horizon cross-entropy-method MPC on the true model
            reference, for any system, at a large sampling budget
 ========== ==================================================================================
 
+The data-driven baseline of the paper's table, Deep Koopman + MPC (DKUC), learns its model from
+interaction and is trained like the learned methods (``sdec-trl train --algo dkuc``,
+:mod:`sdec_trl.training.dkuc`); its controller, box-constrained linear MPC on the lifted model,
+is :class:`~sdec_trl.baselines.koopman_mpc.LinearMPC`.
+
 The defaults per built-in system (:data:`DEFAULT_OPTIONS`) are chosen so that an evaluation of
 50 episodes runs in about a minute or less on two CPU cores; every one can be overridden through
 ``make_controller(name, system, **options)``.
@@ -36,6 +41,7 @@ from sdec_trl.baselines.energy import (
     QuadrotorHoverControl,
 )
 from sdec_trl.baselines.ilqr import ILQR, ILQRSolution
+from sdec_trl.baselines.koopman_mpc import LinearMPC, QuadraticCost, fit_quadratic_cost
 from sdec_trl.baselines.lqr import (
     LinearQuadraticModel,
     LQRFeedback,
@@ -55,12 +61,15 @@ __all__ = [
     "CrossEntropyMPC",
     "ILQRSolution",
     "LQRFeedback",
+    "LinearMPC",
     "LinearQuadraticModel",
     "OpenLoopILQR",
     "PendubotEnergyControl",
     "PendulumEnergyControl",
+    "QuadraticCost",
     "QuadrotorHoverControl",
     "RecedingHorizonILQR",
+    "fit_quadratic_cost",
     "linear_quadratic_model",
     "make_controller",
     "make_lqr_policy",

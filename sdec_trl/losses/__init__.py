@@ -1,7 +1,9 @@
-"""TorchRL loss modules: SDEC-SAC, least-squares policy evaluation, the natural policy gradient."""
+"""TorchRL loss modules: SDEC-SAC, least-squares policy evaluation, the natural policy gradient,
+the multi-step prediction loss of the deep Koopman model."""
 
+from sdec_trl.losses.koopman import KoopmanLoss
 from sdec_trl.losses.lspe import LSPELoss, LSPESolution
 from sdec_trl.losses.npg import NaturalPolicyGradient
 from sdec_trl.losses.sac import SpectralSACLoss
 
-__all__ = ["LSPELoss", "LSPESolution", "NaturalPolicyGradient", "SpectralSACLoss"]
+__all__ = ["KoopmanLoss", "LSPELoss", "LSPESolution", "NaturalPolicyGradient", "SpectralSACLoss"]

@@ -1,7 +1,9 @@
-"""Networks: the spectral critic, the MLP baseline critic, the SAC actor, the log-linear policy."""
+"""Networks: the spectral critic, the MLP baseline critic, the SAC actor, the log-linear policy,
+the deep Koopman model of the DKUC baseline."""
 
 from sdec_trl.modules.actor import BoundedLogStd, make_actor, tanh_normal_parts, tanh_normal_rsample
 from sdec_trl.modules.critic import SpectralCritic
+from sdec_trl.modules.koopman import KoopmanModel
 from sdec_trl.modules.loglinear import (
     GridCategorical,
     LogLinearPolicy,
@@ -13,6 +15,7 @@ from sdec_trl.modules.mlp_critic import MLPCritic
 __all__ = [
     "BoundedLogStd",
     "GridCategorical",
+    "KoopmanModel",
     "LogLinearPolicy",
     "MLPCritic",
     "SpectralCritic",

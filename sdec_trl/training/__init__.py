@@ -6,12 +6,14 @@ The evaluation protocol they share lives in :mod:`sdec_trl.evaluation`.
 from sdec_trl.training.checkpoint import CheckpointError
 from sdec_trl.training.config import (
     FEATURES,
+    DKUCConfig,
     NPGConfig,
     SACConfig,
     TrainConfig,
     config_from_dict,
     load_config,
 )
+from sdec_trl.training.dkuc import DKUCTrainer, make_dkuc_components
 from sdec_trl.training.npg import NPGTrainer, make_npg_components
 from sdec_trl.training.registry import ALGORITHMS, get_algorithm, load_run_policy
 from sdec_trl.training.run import RunDirectory, append_evaluation_row, read_scalar
@@ -22,6 +24,8 @@ __all__ = [
     "ALGORITHMS",
     "FEATURES",
     "CheckpointError",
+    "DKUCConfig",
+    "DKUCTrainer",
     "NPGConfig",
     "NPGTrainer",
     "RunDirectory",
@@ -35,6 +39,7 @@ __all__ = [
     "get_algorithm",
     "load_config",
     "load_run_policy",
+    "make_dkuc_components",
     "make_npg_components",
     "make_sac_components",
     "read_scalar",

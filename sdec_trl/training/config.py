@@ -21,6 +21,8 @@ from sdec_trl.checks import (
 
 __all__ = [
     "FEATURES",
+    "CollectionRounds",
+    "DKUCConfig",
     "FeatureConfig",
     "NPGConfig",
     "SACConfig",
@@ -184,8 +186,24 @@ class FeatureConfig:
         return self.landmark_low, self.landmark_high
 
 
+class CollectionRounds:
+    """Collection in rounds (a mixin of the off-policy configs, which have ``num_envs``,
+    ``steps_per_round`` and ``warmup_steps``): ``num_envs * steps_per_round`` frames, then a
+    round of updates."""
+
+    @property
+    def frames_per_round(self) -> int:
+        """Frames collected between two rounds of updates (``num_envs * steps_per_round``)."""
+        return self.num_envs * self.steps_per_round
+
+    @property
+    def warmup_frames(self) -> int:
+        """``warmup_steps`` rounded up to whole collection rounds (what actually runs)."""
+        return -(-self.warmup_steps // self.frames_per_round) * self.frames_per_round
+
+
 @dataclass
-class SACConfig(FeatureConfig, TrainConfig):
+class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     """SDEC-SAC (the paper's practical SDEC) and its MLP-critic baseline.
 
     Defaults follow the authors' settings (actor MLP 2x256 with log-std in [-5, 2], Adam 3e-4
@@ -291,16 +309,6 @@ class SACConfig(FeatureConfig, TrainConfig):
         check_int("warmup_steps", self.warmup_steps, 0)
         self._check_some_update_runs()
 
-    @property
-    def frames_per_round(self) -> int:
-        """Frames collected between two rounds of updates (``num_envs * steps_per_round``)."""
-        return self.num_envs * self.steps_per_round
-
-    @property
-    def warmup_frames(self) -> int:
-        """``warmup_steps`` rounded up to whole collection rounds (what actually runs)."""
-        return -(-self.warmup_steps // self.frames_per_round) * self.frames_per_round
-
     def _check_some_update_runs(self) -> None:
         """Refuses settings under which training would end without one gradient update."""
         if self.buffer_size < self.batch_size:
@@ -372,6 +380,109 @@ class NPGConfig(FeatureConfig, TrainConfig):
         check_int("burn_in", self.burn_in, 0)
         check_positive("step_size", self.step_size)
         check_nonnegative("ridge", self.ridge)
+
+
+@dataclass
+class DKUCConfig(CollectionRounds, TrainConfig):
+    """Deep Koopman with control + MPC (the paper's DKUC baseline): a data-driven model.
+
+    The lifted linear model ``z' = A z + B a + c``, ``z = [x, g_theta(x)]``
+    (:class:`~sdec_trl.modules.KoopmanModel`) is trained on the environment's transitions by
+    the multi-step prediction loss (:class:`~sdec_trl.losses.KoopmanLoss`) and controlled by
+    box-constrained linear MPC (:class:`~sdec_trl.baselines.LinearMPC`) with a quadratic cost
+    fitted to the reward; it never calls the system's dynamics. Data: ``warmup_steps`` of
+    uniformly random actions, then the MPC on the current model with Gaussian exploration.
+
+    Attributes:
+        lift_dim: learned observables ``p`` of the lifting (0: linear DMD with control).
+        lift_hidden: hidden widths of the lifting network ``g_theta``.
+        lift_activation: its activation (``elu``, ``relu``, ``tanh``).
+        prediction_horizon: ``H``, the steps of each training window of the multi-step loss.
+        lifted_weight: weight of the lifted-space term of the loss.
+        model_lr: Adam learning rate of the model.
+        batch_size: windows per gradient step.
+        buffer_size: replay capacity (frames).
+        warmup_steps: frames of uniformly random actions before the first model fit
+            (rounded up to whole collection rounds).
+        steps_per_round: env steps per env between two rounds of model updates.
+        updates_per_step: model gradient steps per collected frame.
+        exploration_std: std of the Gaussian noise added to the MPC's actions while
+            collecting, as a fraction of the action box's half-width.
+        reset_probability: while collecting, end each episode after every step with this
+            probability (a truncation), so the data holds more starts of the reset
+            distribution, e.g. more visits near the goal (0: whole episodes).
+        mpc_horizon: the MPC's receding horizon.
+        terminal_weight: multiplier of the state cost at the horizon's last step.
+        qp_iterations: projected Newton iterations of each MPC plan.
+        cost_obs_weights: weights added to the fitted cost, one per observation coordinate
+            (``None``: the fitted cost alone), for what the reward leaves free until a failure
+            (the cart's position).
+        min_action_weight: floor of the fitted action weights (a strictly convex plan).
+    """
+
+    algo: ClassVar[str] = "dkuc"
+
+    total_steps: int = 15_000
+    lift_dim: int = 32
+    lift_hidden: tuple[int, ...] = (128, 128)
+    lift_activation: str = "elu"
+    prediction_horizon: int = 10
+    lifted_weight: float = 1.0
+    model_lr: float = 1e-3
+    batch_size: int = 128
+    buffer_size: int = 200_000
+    warmup_steps: int = 3_000
+    steps_per_round: int = 25
+    updates_per_step: float = 0.25
+    exploration_std: float = 0.1
+    reset_probability: float = 0.0
+    mpc_horizon: int = 30
+    terminal_weight: float = 1.0
+    qp_iterations: int = 30
+    cost_obs_weights: tuple[float, ...] | None = None
+    min_action_weight: float = 1e-4
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_int("lift_dim", self.lift_dim, 0)
+        if not isinstance(self.lift_hidden, (tuple, list)) or any(
+            isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.lift_hidden
+        ):
+            raise ValueError(
+                f"lift_hidden must be integer layer widths >= 1, got {self.lift_hidden!r}."
+            )
+        self.lift_hidden = tuple(int(h) for h in self.lift_hidden)
+        for name in (
+            "prediction_horizon",
+            "batch_size",
+            "buffer_size",
+            "steps_per_round",
+            "mpc_horizon",
+            "qp_iterations",
+        ):
+            check_int(name, getattr(self, name))
+        check_int("warmup_steps", self.warmup_steps)  # the first model is fitted on it
+        for name in ("model_lr", "updates_per_step", "min_action_weight"):
+            check_positive(name, getattr(self, name))
+        for name in ("lifted_weight", "exploration_std", "terminal_weight"):
+            check_nonnegative(name, getattr(self, name))
+        check_real("reset_probability", self.reset_probability, low=0.0, high=1.0, high_open=True)
+        if self.cost_obs_weights is not None:
+            if not isinstance(self.cost_obs_weights, (tuple, list)):
+                raise ValueError(
+                    f"cost_obs_weights must be a sequence of numbers, got {self.cost_obs_weights!r}."
+                )
+            self.cost_obs_weights = tuple(
+                check_nonnegative(f"cost_obs_weights[{i}]", w)
+                for i, w in enumerate(self.cost_obs_weights)
+            )
+        if self.total_steps <= self.warmup_frames:
+            raise ValueError(
+                f"total_steps={self.total_steps} ends within the random warm-up of "
+                f"{self.warmup_frames} frames (warmup_steps rounded up to whole rounds of "
+                f"num_envs * steps_per_round = {self.frames_per_round} frames): raise "
+                "total_steps or lower warmup_steps."
+            )
 
 
 def field_docs(cls: type) -> dict[str, str]:

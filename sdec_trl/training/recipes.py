@@ -91,7 +91,9 @@ def make_config(algo: str = "sac", **settings) -> TrainConfig:
     if unknown:
         raise ValueError(f"unknown setting(s) {unknown} for --algo {algo}.")
     system = settings.get("system", fields["system"].default)
-    features = settings.get("features", fields["features"].default)
+    features = settings.get(
+        "features", fields["features"].default if "features" in fields else None
+    )
     merged = {**recipe(algo, system, features), **settings}
     return cls(**merged)
 
