@@ -8,6 +8,7 @@ from tensordict import TensorDict
 
 from sdec_trl import make_system
 from sdec_trl.baselines import LinearMPC, QuadraticCost, fit_quadratic_cost, solve_dare
+from sdec_trl.baselines.koopman_mpc import angle_pairs
 from sdec_trl.losses import KoopmanLoss
 from sdec_trl.modules import KoopmanModel
 
@@ -153,17 +154,35 @@ def test_the_cost_fit_recovers_the_pendubot_reward_exactly():
 
 
 def test_the_cost_fit_adds_weights_and_floors_the_action_weight():
-    system = make_system("cartpole")  # its reward leaves the cart and the force free
+    system = make_system("quadrotor2d")  # r = -[px^2 + (pz - 0.5)^2]: no action term
     g = torch.Generator().manual_seed(0)
-    s = torch.randn(500, 4, generator=g)
-    a = torch.rand(500, 1, generator=g) * 2 - 1
-    cost, _ = fit_quadratic_cost(system, s, a, obs_weight=[0.1, 0, 0, 0, 0], min_action_weight=1e-3)
-    assert float(cost.obs_weight[0]) == pytest.approx(0.1, abs=1e-8)
-    assert float(cost.action_weight[0]) == pytest.approx(1e-3)
+    s = system.sample_initial_state(500, g) + torch.randn(500, 6, generator=g)
+    a = torch.rand(500, 2, generator=g) * 2 - 1
+    extra = [0.1, 0, 0, 0, 0, 0, 0.2]
+    cost, _ = fit_quadratic_cost(system, s, a, obs_weight=extra, min_action_weight=1e-3)
+    expected = torch.tensor([1.1, 0, 1, 0, 0, 0, 0.2], dtype=torch.float64)
+    torch.testing.assert_close(cost.obs_weight, expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(cost.action_weight, torch.full((2,), 1e-3, dtype=torch.float64))
     with pytest.raises(ValueError, match="obs_weight"):
         fit_quadratic_cost(system, s, a, obs_weight=-1.0)
     with pytest.raises(ValueError, match="action_weight > 0"):
         QuadraticCost(torch.ones(2), torch.zeros(1), torch.zeros(2), torch.zeros(1))
+
+
+def test_an_angle_s_cos_and_sin_share_one_weight():
+    # the pendulum's theta^2 is fitted by q |(cos, sin) - (1, 0)|^2 = 2 q (1 - cos theta): one
+    # weight for the pair, so the cost is increasing all the way round, about q theta^2 at the
+    # goal (with free weights the fit would load cos alone, flat at the goal)
+    system = make_system("pendulum")
+    g = torch.Generator().manual_seed(0)
+    s = system.sample_initial_state(3000, g)
+    a = torch.rand(3000, 1, generator=g) * 4 - 2
+    cost, _ = fit_quadratic_cost(system, s, a)
+    q = cost.obs_weight
+    assert float(q[0]) == float(q[1]) > 0.5
+    assert angle_pairs(system.observe(s)) == [(0, 1)]
+    assert angle_pairs(make_system("pendubot").observe(torch.randn(100, 4))) == [(0, 1), (2, 3)]
+    assert angle_pairs(torch.randn(100, 3)) == []
 
 
 # ---------------------------------------------------------------------------- the MPC

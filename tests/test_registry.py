@@ -21,7 +21,7 @@ from sdec_trl.training.recipes import make_config
 
 
 def test_each_algorithm_is_registered_once_with_its_parts():
-    assert sorted(ALGORITHMS) == ["npg", "sac"]
+    assert sorted(ALGORITHMS) == ["dkuc", "npg", "sac"]
     assert get_algorithm("sac").config_class is SACConfig
     assert get_algorithm("sac").trainer_class is SACTrainer
     assert get_algorithm("npg").trainer_class is NPGTrainer
@@ -30,7 +30,7 @@ def test_each_algorithm_is_registered_once_with_its_parts():
         restored = config_from_dict(algorithm.config_class().to_dict())
         assert type(restored) is algorithm.config_class
     with pytest.raises(
-        ValueError, match=r"unknown algorithm 'ppo'; expected one of \['npg', 'sac'\]"
+        ValueError, match=r"unknown algorithm 'ppo'; expected one of \['dkuc', 'npg', 'sac'\]"
     ):
         get_algorithm("ppo")
     with pytest.raises(ValueError, match="unknown algorithm 'ppo' in the stored config"):

@@ -42,7 +42,7 @@ from sdec_trl.checks import check_int, check_nonnegative, check_positive
 from sdec_trl.modules.koopman import KoopmanModel
 from sdec_trl.systems import ControlSystem
 
-__all__ = ["LinearMPC", "QuadraticCost", "fit_quadratic_cost"]
+__all__ = ["LinearMPC", "QuadraticCost", "angle_pairs", "fit_quadratic_cost"]
 
 Tensor = torch.Tensor
 
@@ -113,7 +113,8 @@ def fit_quadratic_cost(
 
     Solves ``min_{q, r >= 0, k} sum_i (k + c(obs(s_i), a_i) + r(s_i, a_i))^2`` (non-negative
     least squares, as a box QP) about the system's target ``o* = obs(target_state)``,
-    ``a* = target_action``; then adds ``obs_weight`` to ``q`` (a cost the reward lacks, e.g. on
+    ``a* = target_action``, with one weight shared by the (cos, sin) coordinates of each angle
+    (:func:`angle_pairs`); then adds ``obs_weight`` to ``q`` (a cost the reward lacks, e.g. on
     the cart's position, which the cart-pole's reward leaves free until it fails) and floors
     ``r`` at ``min_action_weight``.
 
@@ -152,7 +153,20 @@ def fit_quadratic_cost(
     obs = system.observe(state).double()
     act = system.clip_action(action).double()
     y = -system.reward(state, action).double().reshape(-1)
-    X = torch.cat([(obs - o_ref).square(), (act - a_ref).square(), torch.ones_like(y)[:, None]], -1)
+    # one weight per coordinate, except that the (cos, sin) pair of an angle shares one:
+    # q |(cos, sin) - (cos*, sin*)|^2 = 2 q (1 - cos(theta - theta*)), about q theta^2 near the
+    # goal and increasing all the way round (with free weights a fit over the whole circle can
+    # put all on cos, whose square is flat, theta^4 / 4, at the goal)
+    pairs = angle_pairs(obs)
+    group = list(range(obs.shape[-1]))
+    for i, j in pairs:
+        group[j] = i
+    groups = sorted(set(group))
+    sq = (obs - o_ref).square()
+    obs_cols = torch.stack(
+        [sum(sq[:, k] for k in range(len(group)) if group[k] == g_) for g_ in groups], -1
+    )
+    X = torch.cat([obs_cols, (act - a_ref).square(), torch.ones_like(y)[:, None]], -1)
     scale = X.abs().amax(0).clamp_min(1e-12)  # column scaling for the conditioning
     Xs = X / scale
     n = X.shape[0]
@@ -166,13 +180,37 @@ def fit_quadratic_cost(
     w, _ = box_qp(H, g, lower, upper, max_iter=200, tol=1e-14)
     w = w / scale
     rmse = float((X @ w - y).square().mean().sqrt())
-    n_obs = system.obs_dim
+    n_obs, n_groups = system.obs_dim, len(groups)
     extra = torch.as_tensor(obs_weight, dtype=torch.float64).expand(n_obs)
     if (extra < 0).any() or not bool(torch.isfinite(extra).all()):
         raise ValueError(f"obs_weight must be finite and >= 0, got {obs_weight!r}.")
-    q = w[:n_obs] + extra
-    r = w[n_obs : n_obs + system.action_dim].clamp_min(min_action_weight)
+    q = w[torch.tensor([groups.index(g_) for g_ in group])] + extra
+    r = w[n_groups : n_groups + system.action_dim].clamp_min(min_action_weight)
     return QuadraticCost(q, r, o_ref, a_ref), rmse
+
+
+def angle_pairs(observation: Tensor, tol: float = 1e-5) -> list[tuple[int, int]]:
+    """The coordinate pairs ``(i, j)`` of the observations that are an angle's (cos, sin):
+    ``o_i^2 + o_j^2 = 1`` on every sample, within ``tol`` (each coordinate in one pair at most).
+
+    Examples:
+        >>> import torch
+        >>> from sdec_trl.baselines.koopman_mpc import angle_pairs
+        >>> t = torch.linspace(-3, 3, 50)
+        >>> angle_pairs(torch.stack([t, t.cos(), t.sin(), 0.5 * t], -1))
+        [(1, 2)]
+    """
+    flat = observation.reshape(-1, observation.shape[-1]).double()
+    sq = flat.square()
+    on_circle = ((sq[:, :, None] + sq[:, None, :] - 1.0).abs() <= tol).all(0)
+    pairs, used = [], set()
+    n = flat.shape[-1]
+    for i in range(n):  # over the few coordinates, not the samples
+        for j in range(i + 1, n):
+            if on_circle[i, j] and i not in used and j not in used:
+                pairs.append((i, j))
+                used.update((i, j))
+    return pairs
 
 
 class LinearMPC(nn.Module):

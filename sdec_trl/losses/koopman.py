@@ -39,8 +39,10 @@ class KoopmanLoss(LossModule):
             Defaults to 1.
 
     Keys (:meth:`set_keys`): ``observation`` (default ``"observation"``), ``action``
-    (``"action"``), ``next_observation`` (``("next", "observation")``). The input is a
-    TensorDict of batch shape ``[B, H]``: ``B`` windows of ``H`` consecutive steps.
+    (``"action"``), ``next_observation`` (``("next", "observation")``), ``weight``
+    (``"loss_weight"``, optional: a weight per window, read at its first step and normalised
+    to mean 1; absent, every window counts the same). The input is a TensorDict of batch
+    shape ``[B, H]``: ``B`` windows of ``H`` consecutive steps.
 
     Returns (forward): ``loss_state`` and ``loss_lifted`` (the two terms, the second already
     weighted), and the detached diagnostics ``prediction_rmse`` (of the normalised
@@ -67,6 +69,7 @@ class KoopmanLoss(LossModule):
         observation: NestedKey = "observation"
         action: NestedKey = "action"
         next_observation: NestedKey = ("next", "observation")
+        weight: NestedKey = "loss_weight"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -101,8 +104,16 @@ class KoopmanLoss(LossModule):
         target = model.lift(next_obs)
         n = model.obs_dim
         state_err = (z[..., :n] - target[..., :n]).square()
-        loss_state = state_err.sum(-1).mean()
-        loss_lifted = (z - target).square().sum(-1).mean() * self.lifted_weight
+        lifted_err = (z - target).square().sum(-1)
+        weight = tensordict.get(keys.weight, None)
+        if weight is None:
+            loss_state = state_err.sum(-1).mean()
+            loss_lifted = lifted_err.mean() * self.lifted_weight
+        else:  # one weight per window, normalised to mean 1
+            w = weight.reshape(weight.shape[0], -1)[:, :1].to(z.dtype)
+            w = w / w.mean()
+            loss_state = (state_err.sum(-1) * w).mean()
+            loss_lifted = (lifted_err * w).mean() * self.lifted_weight
         with torch.no_grad():
             rmse = state_err.mean().sqrt()
             final = state_err[:, -1].mean().sqrt()

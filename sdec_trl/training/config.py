@@ -399,6 +399,9 @@ class DKUCConfig(CollectionRounds, TrainConfig):
         lift_activation: its activation (``elu``, ``relu``, ``tanh``).
         prediction_horizon: ``H``, the steps of each training window of the multi-step loss.
         lifted_weight: weight of the lifted-space term of the loss.
+        goal_weighting: weight each training window by ``exp(-goal_weighting * c / mean c)``,
+            ``c`` the MPC's cost at the window's first observation (0: all windows alike), so
+            the model is most accurate near the goal, where the MPC needs it.
         model_lr: Adam learning rate of the model.
         batch_size: windows per gradient step.
         buffer_size: replay capacity (frames).
@@ -428,6 +431,7 @@ class DKUCConfig(CollectionRounds, TrainConfig):
     lift_activation: str = "elu"
     prediction_horizon: int = 10
     lifted_weight: float = 1.0
+    goal_weighting: float = 0.0
     model_lr: float = 1e-3
     batch_size: int = 128
     buffer_size: int = 200_000
@@ -464,7 +468,7 @@ class DKUCConfig(CollectionRounds, TrainConfig):
         check_int("warmup_steps", self.warmup_steps)  # the first model is fitted on it
         for name in ("model_lr", "updates_per_step", "min_action_weight"):
             check_positive(name, getattr(self, name))
-        for name in ("lifted_weight", "exploration_std", "terminal_weight"):
+        for name in ("lifted_weight", "goal_weighting", "exploration_std", "terminal_weight"):
             check_nonnegative(name, getattr(self, name))
         check_real("reset_probability", self.reset_probability, low=0.0, high=1.0, high_open=True)
         if self.cost_obs_weights is not None:

@@ -195,7 +195,15 @@ class DKUCTrainer(Trainer):
     def _windows(self, n: int):
         H, B = self.config.prediction_horizon, self.config.batch_size
         sample = self.replay_buffer.sample(n * B * H).select(*self.loss.in_keys)
-        return sample.reshape(n, B, H)
+        windows = sample.reshape(n, B, H)
+        if self.config.goal_weighting:
+            first = windows.get("observation")[:, :, 0]
+            cost = self.mpc.cost(first, torch.zeros(*first.shape[:-1], self.model.action_dim))
+            cost = cost - cost.min()
+            scale = cost.mean().clamp_min(1e-12)
+            weight = torch.exp(-self.config.goal_weighting * cost / scale)
+            windows.set(self.loss.tensor_keys.weight, weight[..., None].expand(n, B, H))
+        return windows
 
     def train_round(self) -> dict[str, float]:
         cfg = self.config

@@ -58,6 +58,11 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "npg": {
         "pendulum": {"*": {}},
     },
+    # DKUC (benchmarks/RESULTS.md, "DKUC: deep Koopman + MPC"): the drone needs a longer MPC
+    # horizon (60 steps = 0.48 s; 30 steps: -945 at 15k steps, validation starts, seed 0)
+    "dkuc": {
+        "quadrotor2d": {"*": {"mpc_horizon": 60}},
+    },
 }
 
 

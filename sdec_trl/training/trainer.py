@@ -167,13 +167,16 @@ class Trainer:
         raise NotImplementedError
 
     # The collector carries the environments' current step (state, observation, step counter)
-    # between batches; with its frame counter and the environments' generator it is what a
+    # between batches; with its frame counter, its next trajectory id (stored trajectories keep
+    # unique ids, which a SliceSampler relies on) and the environments' generator it is what a
     # resumed run needs to continue the very same episodes. Trainers that collect with
     # ``self.collector`` over ``self.base_env`` (a ControlEnv) put these in their state.
     def collection_state_dict(self) -> dict[str, Any]:
         return {
             "collector": {
-                k: v for k, v in self.collector.state_dict().items() if k in ("frames", "iter")
+                k: v
+                for k, v in self.collector.state_dict().items()
+                if k in ("frames", "iter", "traj_pool")
             },
             "carrier": self.collector._carrier.clone(),
             "env_rng": self.base_env.rng.get_state(),
@@ -182,6 +185,8 @@ class Trainer:
     def load_collection_state_dict(self, state: dict[str, Any]) -> None:
         self.collector._frames = state["collector"]["frames"]
         self.collector._iter = state["collector"]["iter"]
+        if "traj_pool" in state["collector"]:  # the next trajectory id (checkpoints of 0.4 on)
+            self.collector._traj_pool.load_state_dict(state["collector"]["traj_pool"])
         self.collector._carrier.update(state["carrier"].to(self.device), inplace=True)
         self.base_env.rng.set_state(state["env_rng"])
 
