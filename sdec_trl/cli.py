@@ -176,6 +176,68 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- benchmark
+def _parse_value(text: str):
+    import json
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        return text
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _parse_overrides(items: Sequence[str]) -> dict:
+    from sdec_trl.benchmark import METHODS
+
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects [METHOD.]KEY=VALUE, got {item!r}.")
+        method, dot, field = key.rpartition(".")
+        method = method if dot else "*"
+        if method != "*" and method not in METHODS:
+            raise ValueError(
+                f"--set {item!r}: unknown method {method!r}; expected one of {list(METHODS)}."
+            )
+        out.setdefault(method, {})[field] = _parse_value(value)
+    return out
+
+
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from sdec_trl import benchmark
+
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}.")
+    out = args.out or f"runs/benchmark_{args.scale}"
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        print(f"sdec-trl benchmark: {benchmark.RAY_MISSING}", file=sys.stderr)
+        return 2
+    result = benchmark.run(
+        out,
+        args.scale,
+        address=args.address,
+        workers=args.workers,
+        figures=not args.no_figures,
+        progress=not args.no_progress,
+        systems=args.systems,
+        sigmas=args.sigmas,
+        seeds=args.seeds,
+        methods=args.methods,
+        studies=args.studies,
+        overrides=_parse_overrides(args.set),
+    )
+    n, failed = len(result["records"]), len(result["failed"])
+    print(
+        f"benchmark {args.scale}: {n - failed} of {n} trials done, {failed} failed; "
+        f"{result['results']}, {result['table']}, {len(result['figures'])} figures in {Path(out) / 'figures'}"
+    )
+    return 1 if failed else 0
+
+
 # ---------------------------------------------------------------------------- plot
 def _cmd_plot(args: argparse.Namespace) -> int:
     from sdec_trl.training.plotting import plot_runs
@@ -311,6 +373,44 @@ def build_parser() -> argparse.ArgumentParser:
         help="required: the file is yours (reading the old format can run code it contains)",
     )
     p.set_defaults(func=_cmd_upgrade_checkpoint)
+
+    p = sub.add_parser(
+        "benchmark",
+        help="the paper's Table I and figures: every system x sigma x method x seed, on Ray",
+        formatter_class=_HelpFormatter,
+        description=(
+            "Runs the grid of a scale on Ray (a local instance, one single-threaded trial per "
+            "core, or the cluster at --address) into OUT: each trial an ordinary run folder "
+            "under OUT/runs, then OUT/results.csv, OUT/table.md and OUT/figures/*.png. The same "
+            "command again skips finished trials and resumes partial ones. Needs Ray: "
+            'pip install "sdec-trl[benchmark]".'
+        ),
+    )
+    p.add_argument("--scale", default="smoke", choices=["smoke", "quick", "paper"])
+    p.add_argument("--out", default=None, help="benchmark folder (default: runs/benchmark_SCALE)")
+    p.add_argument("--systems", nargs="+", default=None, help="narrow the table's systems")
+    p.add_argument("--sigmas", nargs="+", type=float, default=None, help="narrow the noise levels")
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="the training seeds")
+    p.add_argument("--methods", nargs="+", default=None, help="narrow the methods")
+    p.add_argument(
+        "--studies",
+        nargs="+",
+        default=["table", "noise", "features", "alpha"],
+        choices=["table", "noise", "features", "alpha"],
+        help="the table and the sweeps to run",
+    )
+    p.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="[METHOD.]KEY=VALUE",
+        help="override a setting of every trained method (KEY=VALUE) or of one method",
+    )
+    p.add_argument("--address", default=None, help="an existing Ray cluster (e.g. auto)")
+    p.add_argument("--workers", type=int, default=None, help="local trials at once (cores)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser("systems", help="list the built-in systems")
     p.add_argument("--sigma", type=float, default=0.0)

@@ -47,9 +47,18 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path):
 
 
 def test_the_model_is_fitted_at_the_end_of_the_warm_up(tmp_path):
-    trainer = DKUCTrainer(DKUCConfig(total_steps=800, **SMALL), tmp_path, progress=False)
+    config = DKUCConfig(total_steps=800, goal_weighting=5.0, **SMALL)
+    trainer = DKUCTrainer(config, tmp_path, progress=False)
     trainer.train()
     assert trainer.fitted and trainer.updates > 0
+    # goal weighting: windows that start at a lower cost weigh more
+    windows = trainer._windows(1)[0]
+    first = windows["observation"][:, 0]
+    cost = trainer.mpc.cost(first, torch.zeros(first.shape[0], 1))
+    weight = windows["loss_weight"][:, 0]
+    order = cost.argsort()
+    assert bool((weight[order][1:] <= weight[order][:-1] + 1e-6).all())
+    assert float(weight.max() / weight.min()) > 2.0
     # the cost was fitted to the pendulum's reward: a weight on cos(theta) about upright
     assert float(trainer.mpc.cost.obs_weight[0]) > 0.5
     assert (trainer.model.obs_scale > 0.1).all()  # the normalisation was set from data
@@ -121,3 +130,27 @@ def test_cost_weights_must_match_the_observation(tmp_path):
     with pytest.raises(ValueError, match="one weight per observation coordinate"):
         DKUCTrainer(config, tmp_path, progress=False)
     assert not (tmp_path / "config.json").exists()
+
+
+def test_a_short_run_balances_the_pendubot_far_better_than_the_zero_action(tmp_path):
+    # the pendubot starts near upright; falling scores about -600 on these starts
+    from tensordict.nn import TensorDictModule
+
+    from sdec_trl import evaluate_policy, make_system
+
+    config = DKUCConfig(
+        system="pendubot",
+        total_steps=6000,
+        warmup_steps=3000,
+        eval_every=6000,
+        eval_episodes=10,
+        eval_seed=11,
+        threads=1,
+    )
+    summary = DKUCTrainer(config, tmp_path, progress=False).train()
+    zero = TensorDictModule(
+        lambda o: torch.zeros(*o.shape[:-1], 1), in_keys=["observation"], out_keys=["action"]
+    )
+    baseline = evaluate_policy(zero, make_system("pendubot"), num_episodes=10, seed=11).mean
+    assert baseline < -400
+    assert summary["final_return_mean"] > 0.25 * baseline  # at least 4x less cost

@@ -243,3 +243,21 @@ def test_the_mpc_refuses_mismatched_parts():
     wrong = QuadraticCost(torch.ones(3), torch.ones(1), torch.zeros(3), torch.zeros(1))
     with pytest.raises(ValueError, match="width 3"):
         LinearMPC(model, wrong, torch.tensor([-1.0]), torch.tensor([1.0]))
+
+
+def test_window_weights_reweight_the_loss():
+    torch.manual_seed(0)
+    model = _linear_model(lift_dim=2, hidden=(8,))
+    loss = KoopmanLoss(model)
+    data = _windows(H=4, n=6)
+    plain = loss(data).detach()
+    data.set("loss_weight", torch.full((6, 4, 1), 3.0, dtype=torch.float64))
+    uniform = loss(data).detach()  # normalised to mean 1: the same loss
+    torch.testing.assert_close(uniform["loss_state"], plain["loss_state"])
+    w = torch.zeros(6, 4, 1, dtype=torch.float64)
+    w[2] = 1.0
+    data.set("loss_weight", w)
+    only = loss(data).detach()
+    alone = loss(data[2:3].exclude("loss_weight")).detach()
+    torch.testing.assert_close(only["loss_state"], alone["loss_state"])
+    torch.testing.assert_close(only["loss_lifted"], alone["loss_lifted"])

@@ -18,6 +18,8 @@ energy     energy-based swing-up / balance with an LQR catch (pendulum, cart-pol
 cem-mpc    receding-horizon cross-entropy-method MPC on the true model
            (:class:`~sdec_trl.baselines.sampling_mpc.CrossEntropyMPC`): the near-optimal
            reference, for any system, at a large sampling budget
+dp         dynamic programming on a state grid (:class:`~sdec_trl.baselines.dp.GridDynamicProgramming`):
+           the optimal policy of systems with a 2-D state (the pendulum), the exact reference
 ========== ==================================================================================
 
 The data-driven baseline of the paper's table, Deep Koopman + MPC (DKUC), learns its model from
@@ -33,6 +35,7 @@ The defaults per built-in system (:data:`DEFAULT_OPTIONS`) are chosen so that an
 from __future__ import annotations
 
 from sdec_trl.baselines.controllers import CONTROLLERS, DEFAULT_OPTIONS, make_controller
+from sdec_trl.baselines.dp import GridDynamicProgramming
 from sdec_trl.baselines.energy import (
     CartPoleEnergyControl,
     CatchSwitch,
@@ -59,6 +62,7 @@ __all__ = [
     "CartPoleEnergyControl",
     "CatchSwitch",
     "CrossEntropyMPC",
+    "GridDynamicProgramming",
     "ILQRSolution",
     "LQRFeedback",
     "LinearMPC",

@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 
 from tensordict.nn import TensorDictModule
 
+from sdec_trl.baselines.dp import GridDynamicProgramming
 from sdec_trl.baselines.energy import (
     CartPoleEnergyControl,
     CatchSwitch,
@@ -47,6 +48,8 @@ DEFAULT_OPTIONS: dict[str, dict[str, dict]] = {
             "terminal_cost": False,
         },
         "energy": {"catch_level": 2.0},
+        # the velocity is clipped to [-8, 8] by the dynamics; the angle is periodic
+        "dp": {"state_low": (None, -8.0), "state_high": (None, 8.0)},
     },
     "pendubot": {
         "lqr": {},
@@ -267,9 +270,15 @@ def _make_cem_mpc(system: ControlSystem, **options) -> TensorDictModule:
     return TensorDictModule(module, in_keys=["state", "episode_step"], out_keys=["action"])
 
 
-# make_controller reads a factory's keyword-only options from its signature: this one's are
-# CrossEntropyMPC's, declared there once
+def _make_dp(system: ControlSystem, **options) -> TensorDictModule:
+    module = GridDynamicProgramming(system, **options)
+    return TensorDictModule(module, in_keys=["state", "episode_step"], out_keys=["action"])
+
+
+# make_controller reads a factory's keyword-only options from its signature: these are
+# CrossEntropyMPC's and GridDynamicProgramming's, declared there once
 _make_cem_mpc.__signature__ = inspect.signature(CrossEntropyMPC)
+_make_dp.__signature__ = inspect.signature(GridDynamicProgramming)
 
 
 #: The registry of controllers: name -> factory ``(system, **options) -> TensorDictModule``.
@@ -279,6 +288,7 @@ CONTROLLERS: dict[str, Callable[..., TensorDictModule]] = {
     "ilqr-mpc": _make_ilqr_mpc,
     "energy": _make_energy,
     "cem-mpc": _make_cem_mpc,
+    "dp": _make_dp,
 }
 
 
@@ -286,7 +296,8 @@ def make_controller(name: str, system: ControlSystem, **options) -> TensorDictMo
     """Builds a model-based controller for ``system`` as a TorchRL policy.
 
     Args:
-        name (str): one of ``"lqr"``, ``"ilqr"``, ``"ilqr-mpc"``, ``"energy"``.
+        name (str): one of ``"lqr"``, ``"ilqr"``, ``"ilqr-mpc"``, ``"energy"``, ``"cem-mpc"``,
+            ``"dp"``.
         system (ControlSystem): the system to control (its noise-free dynamics are the model).
         **options: controller options, overriding :data:`DEFAULT_OPTIONS` for the system:
 
@@ -305,10 +316,14 @@ def make_controller(name: str, system: ControlSystem, **options) -> TensorDictMo
             - ``energy``: ``catch_level`` (the LQR catch region ``e^T P e < level``),
               ``state_cost``, ``action_cost`` (of the catch LQR), and the gains of the law
               (see :mod:`sdec_trl.baselines.energy`).
+            - ``cem-mpc``: see :class:`~sdec_trl.baselines.sampling_mpc.CrossEntropyMPC`.
+            - ``dp``: ``state_low``, ``state_high`` (the grid's box), ``grid``, ``actions``,
+              ``quadrature``, ``horizon``, ``discount``, ``stationary`` (see
+              :class:`~sdec_trl.baselines.dp.GridDynamicProgramming`; 2-D states only).
 
     Returns:
         A ``TensorDictModule`` writing ``"action"``: from ``"state"`` (``lqr``, ``energy``) or
-        from ``"state"`` and ``"episode_step"`` (``ilqr``, ``ilqr-mpc``).
+        from ``"state"`` and ``"episode_step"`` (``ilqr``, ``ilqr-mpc``, ``cem-mpc``, ``dp``).
 
     Raises:
         ValueError: for an unknown controller or option, a system the controller does not

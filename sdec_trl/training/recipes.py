@@ -58,9 +58,14 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "npg": {
         "pendulum": {"*": {}},
     },
-    # DKUC (benchmarks/RESULTS.md, "DKUC: deep Koopman + MPC"): the drone needs a longer MPC
-    # horizon (60 steps = 0.48 s; 30 steps: -945 at 15k steps, validation starts, seed 0)
+    # DKUC (benchmarks/RESULTS.md, "DKUC: deep Koopman + MPC"; 15k steps, validation starts
+    # --eval-seed 7). The drone needs a longer MPC horizon (60 steps = 0.48 s; 30 steps: -945,
+    # seed 0). The pendulum needs a model that is right near the top, where the data are few
+    # and the action's effect on (cos, sin) has the opposite sign to the bottom's: windows
+    # weighted towards the goal and short episodes (more starts) give -1237 / -584 / -1043
+    # (seeds 0-2) against -1474 / -1473 / -1478 with the defaults
     "dkuc": {
+        "pendulum": {"*": {"reset_probability": 0.1, "goal_weighting": 10.0}},
         "quadrotor2d": {"*": {"mpc_horizon": 60}},
     },
 }

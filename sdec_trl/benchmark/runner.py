@@ -1,0 +1,245 @@
+"""Running the benchmark's trials: each an ordinary run folder, scheduled on Ray.
+
+:func:`run_trial` runs one :class:`~sdec_trl.benchmark.grid.Trial` in
+``BENCH/runs/<trial name>``: a trained method is a run folder of ``sdec-trl train`` (resumed
+from its checkpoint when the folder holds a partial run), a controller writes the
+``evaluations.csv`` row of ``sdec-trl eval``; both end by writing ``trial.json`` (atomically),
+the mark of a finished trial that a restarted benchmark skips. :func:`run_benchmark` sends the
+unfinished trials to Ray (a local instance with one single-threaded worker per core, or the
+cluster at ``address``), reports each as it finishes and never lets one failure stop the others.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from sdec_trl.benchmark.grid import TRAINED_METHODS, Trial
+
+__all__ = ["RAY_MISSING", "run_benchmark", "run_trial", "trial_folder"]
+
+RAY_MISSING = (
+    "sdec-trl benchmark runs its trials on Ray, which is not installed: "
+    'pip install "sdec-trl[benchmark]" (or pip install ray).'
+)
+
+
+def trial_folder(root: str | Path, trial: Trial) -> Path:
+    return Path(root) / "runs" / trial.name
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def run_trial(trial: Trial, root: str | Path) -> dict[str, Any]:
+    """Runs (or finishes, or reads back) one trial; returns its result record.
+
+    The record: the trial's fields, ``status`` (``"done"``), ``final_mean`` / ``final_std``
+    (the last evaluation), ``best_mean`` / ``best_std`` (the best one), ``frames``,
+    ``wall_s`` (this trial's seconds, summed over restarts), ``updates_per_s`` and
+    ``run_dir``. Exceptions propagate (see :func:`run_benchmark`).
+    """
+    folder = trial_folder(root, trial)
+    marker = folder / "trial.json"
+    if marker.exists():
+        return {**json.loads(marker.read_text()), "skipped": True}
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    if trial.trained:
+        record = _train(trial, folder)
+    else:
+        record = _control(trial, folder)
+    record.update(
+        trial.to_dict(),
+        status="done",
+        run_dir=str(folder),
+        wall_s=record.pop("previous_s", 0.0) + time.perf_counter() - t0,
+    )
+    _write_json(marker, record)
+    return {**record, "skipped": False}
+
+
+def _train(trial: Trial, folder: Path) -> dict[str, Any]:
+    from sdec_trl.training.recipes import make_config
+    from sdec_trl.training.registry import get_algorithm
+
+    algo, defining = TRAINED_METHODS[trial.method]
+    settings = {**defining, **trial.options()}
+    config = make_config(
+        algo,
+        system=trial.system,
+        sigma=trial.sigma,
+        seed=trial.seed,
+        threads=1,
+        eval_episodes=trial.eval_episodes,
+        **settings,
+    )
+    resume = (folder / "config.json").exists()
+    trainer = get_algorithm(algo).trainer_class(config, folder, resume=resume, progress=False)
+    previous = trainer.elapsed if resume else 0.0  # the seconds of the earlier attempts
+    summary = trainer.train()
+    evals = summary["evaluations"]
+    best = max(evals, key=lambda e: e["mean"])
+    return {
+        "final_mean": summary["final_return_mean"],
+        "final_std": summary["final_return_std"],
+        "best_mean": best["mean"],
+        "best_std": best["std"],
+        "frames": summary["frames"],
+        "updates_per_s": summary["updates"] / max(summary["elapsed_s"], 1e-9),
+        "previous_s": previous,
+    }
+
+
+def _control(trial: Trial, folder: Path) -> dict[str, Any]:
+    from sdec_trl.baselines import make_controller
+    from sdec_trl.evaluation import evaluate_policy
+    from sdec_trl.systems import make_system
+    from sdec_trl.training.run import append_evaluation_row
+
+    system = make_system(trial.system, trial.sigma)
+    policy = make_controller(trial.method, system, **trial.options())
+    result = evaluate_policy(policy, system, num_episodes=trial.eval_episodes)
+    folder.mkdir(parents=True, exist_ok=True)
+    append_evaluation_row(
+        folder / "evaluations.csv",
+        {
+            "source": f"controller:{trial.method}",
+            "system": trial.system,
+            "sigma": trial.sigma,
+            "episodes": result.num_episodes,
+            "mean": result.mean,
+            "std": result.std,
+            "seconds_per_episode": result.seconds_per_episode,
+            "frames": "",
+        },
+    )
+    return {
+        "final_mean": result.mean,
+        "final_std": result.std,
+        "best_mean": result.mean,
+        "best_std": result.std,
+        "frames": 0,
+        "updates_per_s": float("nan"),
+    }
+
+
+def _run_safely(trial: Trial, root: str) -> dict[str, Any]:
+    """:func:`run_trial`, with a failure returned as a record (``status = "failed"``)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    t0 = time.perf_counter()
+    try:
+        return run_trial(trial, root)
+    except BaseException as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        return {
+            **trial.to_dict(),
+            "status": "failed",
+            "error": f"{type(err).__name__}: {first}",
+            "traceback": traceback.format_exc(),
+            "run_dir": str(trial_folder(root, trial)),
+            "wall_s": time.perf_counter() - t0,
+            "skipped": False,
+        }
+
+
+def _summary_line(record: dict[str, Any]) -> str:
+    head = f"{record['system']} sigma={record['sigma']:g} {record['method']} seed={record['seed']}"
+    if record["status"] != "done":
+        return f"FAILED {head}: {record['error']} ({record['run_dir']})"
+    how = "skipped (finished before)" if record.get("skipped") else f"{record['wall_s']:.0f} s"
+    return f"{head}: {record['final_mean']:.2f} +- {record['final_std']:.2f}, {how}"
+
+
+def run_benchmark(
+    trials: list[Trial],
+    root: str | Path,
+    *,
+    address: str | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    echo=print,
+) -> list[dict[str, Any]]:
+    """Runs every trial on Ray; returns one record per trial, in the trials' order.
+
+    Args:
+        trials: the grid (:func:`~sdec_trl.benchmark.grid.build_grid`).
+        root: the benchmark folder (trials go to ``root/runs``).
+        address (str, optional): an existing Ray cluster (``"auto"``, ``"ray://host:10001"``);
+            default: a local instance started here and stopped at the end.
+        workers (int, optional): concurrent trials of the local instance (default: the
+            machine's cores); each trial runs single-threaded.
+        progress (bool): a progress bar over trials with an ETA.
+        echo (callable): where the per-trial summary lines go.
+
+    Raises:
+        RuntimeError: Ray is not installed (the message says how to install it).
+    """
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError(RAY_MISSING) from None
+    root = Path(root)
+    (root / "runs").mkdir(parents=True, exist_ok=True)
+    records: dict[int, dict[str, Any]] = {}
+    todo = []
+    for i, trial in enumerate(trials):
+        marker = trial_folder(root, trial) / "trial.json"
+        if marker.exists():
+            records[i] = {**json.loads(marker.read_text()), "skipped": True}
+        else:
+            todo.append(i)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(trials), initial=len(records), unit="trial", desc="benchmark")
+    say = bar.write if bar is not None else echo
+    for i in sorted(records):
+        say(_summary_line(records[i]))
+    if todo:
+        started_here = not ray.is_initialized()
+        if started_here:
+            kwargs = {"address": address} if address else {"num_cpus": workers or os.cpu_count()}
+            ray.init(
+                **kwargs,
+                include_dashboard=False,
+                log_to_driver=False,
+                runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}},
+            )
+        task = ray.remote(num_cpus=1, max_retries=0)(_run_safely)
+        pending = {task.remote(trials[i], str(root)): i for i in todo}
+        try:
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                i = pending.pop(ready[0])
+                try:
+                    record = ray.get(ready[0])
+                except Exception as err:  # the worker itself died (killed, out of memory)
+                    record = {
+                        **trials[i].to_dict(),
+                        "status": "failed",
+                        "error": f"{type(err).__name__}: {str(err).strip().splitlines()[0]}",
+                        "run_dir": str(trial_folder(root, trials[i])),
+                        "wall_s": float("nan"),
+                        "skipped": False,
+                    }
+                records[i] = record
+                say(_summary_line(record))
+                if bar is not None:
+                    bar.update(1)
+        finally:
+            if started_here:
+                ray.shutdown()
+    if bar is not None:
+        bar.close()
+    return [records[i] for i in range(len(trials))]

@@ -1,0 +1,283 @@
+"""``sdec-trl benchmark``: the grid, Ray runs, restarts, failures and the outputs."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from sdec_trl.benchmark import METHODS, SCALES, Trial, build_grid, run, run_trial
+from sdec_trl.cli import main
+
+pytest.importorskip("ray")
+
+
+def test_the_scales_cover_every_method_and_setting():
+    for scale in SCALES:
+        trials = build_grid(scale)
+        names = [t.name for t in trials]
+        assert len(names) == len(set(names))  # one folder per trial
+        assert {t.method for t in trials} == set(METHODS)
+        assert {t.system for t in trials if t.method == "dp"} == {"pendulum"}  # 2-D state only
+        assert all(t.seed == 0 for t in trials if not t.trained)
+    quick = build_grid("quick")
+    assert {t.system for t in quick} == {"pendulum", "pendubot", "quadrotor2d", "cartpole"}
+    assert {t.sigma for t in quick if "noise" in t.studies} == {0.0, 1.0, 2.0, 3.0}
+    paper = build_grid("paper", studies=["table"])
+    drone = next(t for t in paper if t.system == "quadrotor2d" and t.method == "sdec-rff")
+    assert (
+        dict(drone.settings)["num_features"] == 4096
+        and dict(drone.settings)["total_steps"] == 200_000
+    )
+    assert {t.seed for t in paper if t.trained} == {0, 1, 2, 3}
+
+
+def test_axes_narrow_and_settings_override():
+    trials = build_grid(
+        "smoke",
+        methods=["sdec-rff", "lqr"],
+        sigmas=[1.0],
+        studies=["table"],
+        overrides={"*": {"batch_size": 32}, "lqr": {"action_cost": 0.5}},
+    )
+    assert sorted((t.method, t.sigma) for t in trials) == [("lqr", 1.0), ("sdec-rff", 1.0)]
+    rff = next(t for t in trials if t.method == "sdec-rff")
+    lqr = next(t for t in trials if t.method == "lqr")
+    assert dict(rff.settings)["batch_size"] == 32 and "batch_size" not in dict(lqr.settings)
+    assert dict(lqr.settings) == {"action_cost": 0.5}
+    with pytest.raises(ValueError, match="unknown method"):
+        build_grid("smoke", methods=["ppo"])
+    with pytest.raises(ValueError, match="unknown scale"):
+        build_grid("huge")
+    # a sweep point shared with the table is one trial, in both studies
+    smoke = build_grid("smoke", methods=["sdec-rff"])
+    shared = [t for t in smoke if {"table", "features"} <= t.studies]
+    assert len(shared) == 1 and dict(shared[0].settings)["num_features"] == 64
+
+
+def test_a_partial_trained_trial_resumes_from_its_checkpoint(tmp_path):
+    from sdec_trl.training import SACTrainer
+    from sdec_trl.training.recipes import make_config
+
+    (trial,) = [t for t in build_grid("smoke", methods=["sdec-rff"], sigmas=[0], studies=["table"])]
+    settings = {"features": "rff", **trial.options(), "total_steps": 600}
+    config = make_config(
+        "sac",
+        system="pendulum",
+        sigma=0.0,
+        seed=0,
+        threads=1,
+        eval_episodes=trial.eval_episodes,
+        **settings,
+    )
+    folder = tmp_path / "runs" / trial.name
+    SACTrainer(config, folder, progress=False).train()  # "killed" after 600 of 1200 steps
+    record = run_trial(trial, tmp_path)
+    assert record["status"] == "done" and record["frames"] == 1200
+    logged = [
+        int(r["frames"])
+        for r in _rows(folder / "logs" / "scalars" / "eval" / "return_mean.csv", ("frames", "mean"))
+    ]
+    assert logged == [600, 1200]  # the first half was kept, not trained again
+    assert json.loads((folder / "trial.json").read_text())["frames"] == 1200
+    again = run_trial(trial, tmp_path)
+    assert again["skipped"] and again["final_mean"] == record["final_mean"]
+
+
+def _rows(path, names):
+    return [dict(zip(names, row)) for row in csv.reader(io.StringIO(path.read_text()))]
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    methods = ["sdec-rff", "dkuc", "lqr", "energy", "dp"]
+    result = run(
+        out,
+        "smoke",
+        methods=methods,
+        studies=["table", "noise"],
+        workers=2,
+        progress=False,
+        echo=lambda *_: None,
+    )
+    return out, result
+
+
+def test_smoke_end_to_end_on_two_ray_workers(smoke):
+    out, result = smoke
+    assert not result["failed"]
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert len(rows) == len(result["trials"]) == 10  # 5 methods x sigma in {0, 1}
+    assert all(r["status"] == "done" and r["final_mean"] for r in rows)
+    table = (out / "table.md").read_text()
+    body = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert len(body) == 5
+    for line in body:
+        cells = line.strip("| ").split(" | ")[1:]
+        assert len(cells) == 2 and all(c and "n/a" not in c and "failed" not in c for c in cells)
+    assert "(paper: -279 +- 175)" in table  # the paper's number beside SDEC's cell
+    names = sorted(p.name for p in result["figures"])
+    assert names == [
+        "curves_pendulum_sigma0.png",
+        "curves_pendulum_sigma1.png",
+        "noise.png",
+        "trajectories_pendulum.png",
+    ]
+    assert all(p.stat().st_size > 10_000 for p in result["figures"])
+    # every trial is an ordinary run folder: a trained one can be evaluated on its own
+    dkuc = next(r for r in rows if r["method"] == "dkuc")
+    assert main(["eval", dkuc["run_dir"], "--episodes", "2"]) == 0
+
+
+def test_a_restarted_benchmark_skips_what_it_finished(smoke):
+    out, first = smoke
+    t0 = time.perf_counter()
+    again = run(
+        out,
+        "smoke",
+        methods=["sdec-rff", "dkuc", "lqr", "energy", "dp"],
+        studies=["table", "noise"],
+        progress=False,
+        echo=lambda *_: None,
+    )
+    assert all(r["skipped"] for r in again["records"])
+    assert [r["final_mean"] for r in again["records"]] == [
+        r["final_mean"] for r in first["records"]
+    ]
+    assert time.perf_counter() - t0 < 30  # no trial ran again
+
+
+def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path, capsys):
+    argv = [
+        "benchmark",
+        "--scale",
+        "smoke",
+        "--out",
+        str(tmp_path),
+        "--methods",
+        "lqr",
+        "energy",
+        "--studies",
+        "table",
+        "--sigmas",
+        "0",
+        "--set",
+        "energy.bogus=1",
+        "--workers",
+        "2",
+        "--no-progress",
+        "--no-figures",
+    ]
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    assert "FAILED pendulum sigma=0 energy seed=0: ValueError: unknown option(s) ['bogus']" in out
+    assert "1 of 2 trials done, 1 failed" in out
+    rows = {
+        r["method"]: r for r in csv.DictReader(io.StringIO((tmp_path / "results.csv").read_text()))
+    }
+    assert rows["lqr"]["status"] == "done" and rows["energy"]["status"] == "failed"
+    assert "unknown option" in rows["energy"]["error"]
+    assert "| Energy-based | failed" in (tmp_path / "table.md").read_text()
+
+
+def test_a_killed_benchmark_started_again_skips_finished_trials(tmp_path):
+    argv = [
+        sys.executable,
+        "-m",
+        "sdec_trl.cli",
+        "benchmark",
+        "--scale",
+        "smoke",
+        "--out",
+        str(tmp_path),
+        "--methods",
+        "lqr",
+        "energy",
+        "dp",
+        "ilqr-mpc",
+        "--studies",
+        "table",
+        "--workers",
+        "1",
+        "--no-progress",
+        "--no-figures",
+    ]
+    log = open(tmp_path / "first_attempt.log", "w")  # noqa: SIM115 - the child writes to it
+    proc = subprocess.Popen(
+        argv,
+        start_new_session=True,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "MPLBACKEND": "Agg"},
+    )
+    deadline = time.time() + 120
+    markers = []
+    while time.time() < deadline and not markers:
+        markers = list(tmp_path.glob("runs/*/trial.json"))
+        time.sleep(0.5)
+    assert markers, (
+        "no trial finished in time: " + (tmp_path / "first_attempt.log").read_text()[-2000:]
+    )
+    os.killpg(proc.pid, signal.SIGTERM)
+    proc.wait(timeout=60)
+    log.close()
+    for _ in range(120):  # until the Ray workers of that session are gone too
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.25)
+    finished = {p.parent.name: p.stat().st_mtime_ns for p in tmp_path.glob("runs/*/trial.json")}
+    assert 1 <= len(finished) < 8
+    result = run(
+        tmp_path,
+        "smoke",
+        methods=["lqr", "energy", "dp", "ilqr-mpc"],
+        studies=["table"],
+        workers=2,
+        figures=False,
+        progress=False,
+        echo=lambda *_: None,
+    )
+    assert not result["failed"] and len(result["records"]) == 8
+    for name, mtime in finished.items():  # what had finished was not run again
+        assert (tmp_path / "runs" / name / "trial.json").stat().st_mtime_ns == mtime
+    assert sum(r["skipped"] for r in result["records"]) == len(finished)
+
+
+def test_without_ray_the_command_says_how_to_install_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert main(["benchmark", "--out", str(tmp_path)]) == 2
+    assert 'pip install "sdec-trl[benchmark]"' in capsys.readouterr().err
+
+
+def test_bad_overrides_are_refused(tmp_path, capsys):
+    assert main(["benchmark", "--out", str(tmp_path), "--set", "nope"]) == 2
+    assert "[METHOD.]KEY=VALUE" in capsys.readouterr().err
+    assert main(["benchmark", "--out", str(tmp_path), "--set", "ppo.lr=1"]) == 2
+    assert "unknown method 'ppo'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_whole_smoke_scale(tmp_path):
+    result = run(tmp_path, "smoke", workers=2, progress=False, echo=lambda *_: None)
+    assert not result["failed"]
+    assert len(result["trials"]) == len(build_grid("smoke"))
+    names = {p.name for p in result["figures"]}
+    assert {"noise.png", "features.png", "alpha.png", "trajectories_pendulum.png"} <= names
+    assert "failed" not in (tmp_path / "table.md").read_text()
+
+
+def test_trial_names_are_readable_and_distinct():
+    a = Trial("pendulum", 1.0, "lqr")
+    b = Trial("pendulum", 1.0, "lqr", settings=(("action_cost", 0.5),))
+    assert a.name == "pendulum_sigma1_lqr_seed0" and b.name.startswith(a.name + "_")
+    assert a != b and a == Trial("pendulum", 1.0, "lqr", studies=frozenset({"noise"}))
