@@ -210,7 +210,7 @@ def test_a_killed_benchmark_started_again_skips_finished_trials(tmp_path):
         "--no-progress",
         "--no-figures",
     ]
-    log = open(tmp_path / "first_attempt.log", "w")  # noqa: SIM115 - the child writes to it
+    log = open(tmp_path / "first_attempt.log", "w")
     proc = subprocess.Popen(
         argv,
         start_new_session=True,
