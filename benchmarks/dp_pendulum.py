@@ -2,11 +2,11 @@
 
 ``make_controller("dp", system)``: backward induction over the 200-step episode on a 241 x 241
 (theta, theta_dot) grid, 41 actions, 7-node Gauss-Hermite quadrature over the noise, the
-greedy policy run on the real dynamics; and the stationary policy of the discounted
-(gamma = 0.99) problem by value iteration. Prints the protocol's mean +- std return (50 fixed
-starts) and the solve time, per noise level.
+greedy policy run on the real dynamics (``--stationary``: also the stationary policy of the
+discounted, gamma = 0.99, problem by value iteration, about 1,500 sweeps). Prints the
+protocol's mean +- std return (50 fixed starts) and the solve time, per noise level.
 
-    python benchmarks/dp_pendulum.py [--sigmas 0 1] [--grid 241 241] [--actions 41]
+    python benchmarks/dp_pendulum.py [--sigmas 0 1] [--grid 241 241] [--actions 41] [--stationary]
 """
 
 import argparse
@@ -24,15 +24,18 @@ def main():
     parser.add_argument("--grid", nargs=2, type=int, default=[241, 241])
     parser.add_argument("--actions", type=int, default=41)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--stationary", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# grid {args.grid}, {args.actions} actions, {args.threads} thread(s)")
     for sigma in args.sigmas:
         system = make_system("pendulum", sigma)
-        for label, extra in (
-            ("finite horizon (200 steps, undiscounted)", {}),
-            ("stationary, gamma = 0.99", {"discount": 0.99, "stationary": True}),
-        ):
+        variants = [("finite horizon (200 steps, undiscounted)", {})]
+        if args.stationary:
+            variants.append(
+                ("stationary, gamma = 0.99", {"discount": 0.99, "stationary": True, "tol": 1e-3})
+            )
+        for label, extra in variants:
             t0 = time.perf_counter()
             dp = make_controller("dp", system, grid=tuple(args.grid), actions=args.actions, **extra)
             solve = time.perf_counter() - t0

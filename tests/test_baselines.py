@@ -535,11 +535,13 @@ def test_quadrotor_hover_controller_hovers():
 # ---------------------------------------------------------------------- TorchRL plumbing
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
 def test_every_controller_runs_in_a_collector_and_the_evaluation_protocol(name):
-    pendubot = make_system("pendubot", sigma=1.0)
+    # the dynamic programming grids 2-D states: the pendulum; the others: the pendubot
+    pendubot = make_system("pendulum" if name == "dp" else "pendubot", sigma=1.0)
     options = {"lqr": {}, "energy": {}}
     options["ilqr"] = {"horizon": 20, "max_iter": 2, "initial_guess": "target"}
     options["ilqr-mpc"] = {"horizon": 5, "iterations": 1, "initial_iterations": 2}
     options["cem-mpc"] = {"horizon": 5, "samples": 8, "iterations": 1, "elites": 2}
+    options["dp"] = {"grid": (21, 21), "actions": 5, "horizon": 20}
     policy = make_controller(name, pendubot, **options[name])
     collector = Collector(
         make_env(pendubot, num_envs=3, seed=0),
@@ -551,7 +553,7 @@ def test_every_controller_runs_in_a_collector_and_the_evaluation_protocol(name):
     batches = list(collector)
     collector.shutdown()
     assert batches[0]["action"].shape == (3, 10, 1)
-    assert bool((batches[1]["action"].abs() <= 1.0).all())
+    assert bool((batches[1]["action"].abs() <= pendubot.action_high).all())
     fresh = make_controller(name, pendubot, **options[name])
     result = evaluate_policy(fresh, pendubot, num_episodes=3, max_steps=20)
     assert result.num_episodes == 3 and math.isfinite(result.mean)
@@ -562,7 +564,7 @@ def test_unknown_controller_and_options_are_clear_errors():
     pendulum = make_system("pendulum")
     with pytest.raises(
         ValueError,
-        match=r"unknown controller 'pid'.*'cem-mpc', 'energy', 'ilqr', 'ilqr-mpc', 'lqr'",
+        match=r"unknown controller 'pid'.*'cem-mpc', 'dp', 'energy', 'ilqr', 'ilqr-mpc', 'lqr'",
     ):
         make_controller("pid", pendulum)
     with pytest.raises(ValueError, match=r"unknown option\(s\) \['horizn'\] for controller 'ilqr'"):
