@@ -98,16 +98,7 @@ def _rows(path, names):
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    methods = ["sdec-rff", "dkuc", "lqr", "energy", "dp"]
-    result = run(
-        out,
-        "smoke",
-        methods=methods,
-        studies=["table", "noise"],
-        workers=2,
-        progress=False,
-        echo=lambda *_: None,
-    )
+    result = run(out, "smoke", workers=2, progress=False, echo=lambda *_: None)
     return out, result
 
 
@@ -115,23 +106,28 @@ def test_smoke_end_to_end_on_two_ray_workers(smoke):
     out, result = smoke
     assert not result["failed"]
     rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
-    assert len(rows) == len(result["trials"]) == 10  # 5 methods x sigma in {0, 1}
+    assert len(rows) == len(result["trials"]) == len(build_grid("smoke")) == 26
     assert all(r["status"] == "done" and r["final_mean"] for r in rows)
     table = (out / "table.md").read_text()
     body = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert len(body) == 5
-    for line in body:
+    assert len(body) == len(METHODS)  # every method has its row
+    for line in body:  # and every cell is filled
         cells = line.strip("| ").split(" | ")[1:]
         assert len(cells) == 2 and all(c and "n/a" not in c and "failed" not in c for c in cells)
     assert "(paper: -279 +- 175)" in table  # the paper's number beside SDEC's cell
     names = sorted(p.name for p in result["figures"])
     assert names == [
+        "alpha.png",
         "curves_pendulum_sigma0.png",
         "curves_pendulum_sigma1.png",
+        "features.png",
         "noise.png",
         "trajectories_pendulum.png",
     ]
     assert all(p.stat().st_size > 10_000 for p in result["figures"])
+    # the dynamic-programming optimum is the best cell of each pendulum column
+    dp = {r["sigma"]: float(r["final_mean"]) for r in rows if r["method"] == "dp"}
+    assert all(float(r["final_mean"]) <= dp[r["sigma"]] + 1e-9 for r in rows if r["sigma"] in dp)
     # every trial is an ordinary run folder: a trained one can be evaluated on its own
     dkuc = next(r for r in rows if r["method"] == "dkuc")
     assert main(["eval", dkuc["run_dir"], "--episodes", "2"]) == 0
@@ -140,14 +136,7 @@ def test_smoke_end_to_end_on_two_ray_workers(smoke):
 def test_a_restarted_benchmark_skips_what_it_finished(smoke):
     out, first = smoke
     t0 = time.perf_counter()
-    again = run(
-        out,
-        "smoke",
-        methods=["sdec-rff", "dkuc", "lqr", "energy", "dp"],
-        studies=["table", "noise"],
-        progress=False,
-        echo=lambda *_: None,
-    )
+    again = run(out, "smoke", progress=False, echo=lambda *_: None)
     assert all(r["skipped"] for r in again["records"])
     assert [r["final_mean"] for r in again["records"]] == [
         r["final_mean"] for r in first["records"]
@@ -264,16 +253,6 @@ def test_bad_overrides_are_refused(tmp_path, capsys):
     assert "[METHOD.]KEY=VALUE" in capsys.readouterr().err
     assert main(["benchmark", "--out", str(tmp_path), "--set", "ppo.lr=1"]) == 2
     assert "unknown method 'ppo'" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_the_whole_smoke_scale(tmp_path):
-    result = run(tmp_path, "smoke", workers=2, progress=False, echo=lambda *_: None)
-    assert not result["failed"]
-    assert len(result["trials"]) == len(build_grid("smoke"))
-    names = {p.name for p in result["figures"]}
-    assert {"noise.png", "features.png", "alpha.png", "trajectories_pendulum.png"} <= names
-    assert "failed" not in (tmp_path / "table.md").read_text()
 
 
 def test_trial_names_are_readable_and_distinct():

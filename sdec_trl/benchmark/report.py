@@ -271,6 +271,8 @@ def _trajectories(done, folder: Path, system_name: str, episodes: int = 5):
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             traj = env.rollout(system.horizon, policy, break_when_any_done=False)
         states = traj.get(("next", "state")).numpy()
+        for i in system.angle_coordinates or ():  # angles shown wrapped to [-pi, pi)
+            states[..., i] = np.remainder(states[..., i] + np.pi, 2 * np.pi) - np.pi
         if system_name == "quadrotor2d":  # the flight in the (px, pz) plane
             for k in range(episodes):
                 ax.plot(states[k, :, 0], states[k, :, 2], lw=1)
