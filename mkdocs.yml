@@ -27,6 +27,7 @@ nav:
       - sdec_trl.losses: reference/losses.md
       - sdec_trl.baselines: reference/baselines.md
       - sdec_trl.training: reference/training.md
+      - sdec_trl.benchmark: reference/benchmark.md
 
 markdown_extensions:
   - admonition
