@@ -149,7 +149,7 @@ def fit_quadratic_cost(
     action = action.reshape(-1, system.action_dim)
     target = system.target_state.to(state)
     o_ref = system.observe(target[None])[0].double()
-    a_ref = system.target_action.double()
+    a_ref = system.target_action.to(state.device).double()
     obs = system.observe(state).double()
     act = system.clip_action(action).double()
     y = -system.reward(state, action).double().reshape(-1)
@@ -171,12 +171,12 @@ def fit_quadratic_cost(
     Xs = X / scale
     n = X.shape[0]
     H = Xs.T @ Xs / n
-    H = H + 1e-10 * torch.eye(H.shape[0], dtype=H.dtype)
+    H = H + 1e-10 * torch.eye(H.shape[0], dtype=H.dtype, device=H.device)
     g = -(Xs.T @ y) / n
     k = X.shape[1]
-    lower = torch.zeros(k, dtype=torch.float64)
+    lower = torch.zeros(k, dtype=torch.float64, device=H.device)
     lower[-1] = -torch.inf
-    upper = torch.full((k,), torch.inf, dtype=torch.float64)
+    upper = torch.full((k,), torch.inf, dtype=torch.float64, device=H.device)
     w, _ = box_qp(H, g, lower, upper, max_iter=200, tol=1e-14)
     w = w / scale
     rmse = float((X @ w - y).square().mean().sqrt())
@@ -184,7 +184,7 @@ def fit_quadratic_cost(
     extra = torch.as_tensor(obs_weight, dtype=torch.float64).expand(n_obs)
     if (extra < 0).any() or not bool(torch.isfinite(extra).all()):
         raise ValueError(f"obs_weight must be finite and >= 0, got {obs_weight!r}.")
-    q = w[torch.tensor([groups.index(g_) for g_ in group])] + extra
+    q = w[torch.tensor([groups.index(g_) for g_ in group], device=w.device)] + extra.to(w.device)
     r = w[n_groups : n_groups + system.action_dim].clamp_min(min_action_weight)
     return QuadraticCost(q, r, o_ref, a_ref), rmse
 
@@ -297,15 +297,20 @@ class LinearMPC(nn.Module):
         model, cost, T = self.model, self.cost, self.horizon
         A, B, c = (p.detach().double() for p in (model.A, model.B, model.c))
         n, m, nz = model.obs_dim, model.action_dim, model.lifted_dim
-        powers = [torch.eye(nz, dtype=torch.float64)]
+        dev = A.device
+        powers = [torch.eye(nz, dtype=torch.float64, device=dev)]
         for _ in range(T):
             powers.append(powers[-1] @ A)
         P = torch.stack(powers)  # A^0 .. A^T, [T+1, nz, nz]
         CP = P[:, :n]  # C A^i
         M = CP[:T] @ B  # C A^i B, [T, n, m]
-        k = torch.arange(T)
+        k = torch.arange(T, device=dev)
         lag = k[:, None] - k[None, :]  # row step k+1, action j: C A^(k-j) B for j <= k
-        G = torch.where((lag >= 0)[..., None, None], M[lag.clamp_min(0)], torch.zeros(()))
+        G = torch.where(
+            (lag >= 0)[..., None, None],
+            M[lag.clamp_min(0)],
+            torch.zeros((), dtype=M.dtype, device=dev),
+        )
         G = G.permute(0, 2, 1, 3).reshape(T * n, T * m)
         Phi = CP[1:].reshape(T * n, nz)  # C A^(k+1)
         kappa = (torch.cumsum(P[:T], 0) @ c)[:, :n].reshape(T * n)  # C sum_{i<=k} A^i c

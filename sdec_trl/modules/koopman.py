@@ -214,7 +214,7 @@ class KoopmanModel(nn.Module):
         a = action.reshape(-1, self.action_dim).double()
         X = torch.cat([z, a, torch.ones_like(z[:, :1])], -1)
         gram = X.T @ X / X.shape[0]
-        gram = gram + ridge * torch.eye(gram.shape[0], dtype=gram.dtype)
+        gram = gram + ridge * torch.eye(gram.shape[0], dtype=gram.dtype, device=gram.device)
         W = torch.linalg.solve(gram, X.T @ z_next / X.shape[0])  # [n+p+m+1, n+p]
         n = self.lifted_dim
         self.A.copy_(W[:n].T)

@@ -198,7 +198,8 @@ class DKUCTrainer(Trainer):
         windows = sample.reshape(n, B, H)
         if self.config.goal_weighting:
             first = windows.get("observation")[:, :, 0]
-            cost = self.mpc.cost(first, torch.zeros(*first.shape[:-1], self.model.action_dim))
+            zero = torch.zeros(*first.shape[:-1], self.model.action_dim, device=first.device)
+            cost = self.mpc.cost(first, zero)
             cost = cost - cost.min()
             scale = cost.mean().clamp_min(1e-12)
             weight = torch.exp(-self.config.goal_weighting * cost / scale)
