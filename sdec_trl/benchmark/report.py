@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from sdec_trl.benchmark.grid import METHODS, PAPER_TABLE, Trial
+from sdec_trl.training.plotting import mean_and_band
 from sdec_trl.training.run import read_scalar
 
 __all__ = ["RESULT_FIELDS", "write_figures", "write_results", "write_table"]
@@ -133,14 +134,6 @@ def _curve(run_dir: str) -> tuple[np.ndarray, np.ndarray] | None:
     return steps, values
 
 
-def _mean_band(curves):
-    grid = np.unique(np.concatenate([s for s, _ in curves]))
-    lo, hi = max(s[0] for s, _ in curves), min(s[-1] for s, _ in curves)
-    grid = grid[(grid >= lo) & (grid <= hi)]
-    stacked = np.stack([np.interp(grid, s, v) for s, v in curves])
-    return grid, stacked.mean(0), stacked.min(0), stacked.max(0)
-
-
 def write_figures(
     records: list[dict[str, Any]], trials: list[Trial], folder: str | Path, trajectory_system: str
 ) -> list[Path]:
@@ -170,7 +163,7 @@ def write_figures(
                 curves = [c for c in (_curve(r["run_dir"]) for _, r in rows) if c is not None]
                 if not curves:
                     continue
-                grid, mean, lo, hi = _mean_band(curves)
+                grid, mean, lo, hi = mean_and_band(curves)
                 (line,) = ax.plot(grid, mean, label=f"{method} ({len(curves)} seeds)")
                 if len(curves) > 1:
                     ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.2)

@@ -11,7 +11,7 @@ import numpy as np
 from sdec_trl.training.config import load_config
 from sdec_trl.training.run import RunDirectory, read_scalar
 
-__all__ = ["group_runs", "plot_runs"]
+__all__ = ["group_runs", "mean_and_band", "plot_runs"]
 
 
 def _label(config) -> str:
@@ -43,6 +43,16 @@ def _count(curves) -> str:
     return f"{len(seeds)} runs, seeds {', '.join(str(x) for x in sorted(seeds))}"
 
 
+def mean_and_band(curves: Sequence[tuple[np.ndarray, np.ndarray]]):
+    """``(grid, mean, lowest, highest)`` of curves ``(steps, values)`` interpolated on the union
+    of their steps, over the range all of them cover."""
+    grid = np.unique(np.concatenate([s for s, _ in curves]))
+    lo, hi = max(s[0] for s, _ in curves), min(s[-1] for s, _ in curves)
+    grid = grid[(grid >= lo) & (grid <= hi)]
+    stacked = np.stack([np.interp(grid, s, v) for s, v in curves])
+    return grid, stacked.mean(0), stacked.min(0), stacked.max(0)
+
+
 def plot_runs(
     run_dirs: Sequence[str | Path],
     out: str | Path,
@@ -64,15 +74,10 @@ def plot_runs(
     groups = group_runs(run_dirs, metric)
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for label, curves in sorted(groups.items()):
-        grid = np.unique(np.concatenate([s for s, _, _ in curves]))
-        lo = max(s[0] for s, _, _ in curves)
-        hi = min(s[-1] for s, _, _ in curves)
-        grid = grid[(grid >= lo) & (grid <= hi)]
-        stacked = np.stack([np.interp(grid, s, v) for s, v, _ in curves])
-        mean = stacked.mean(0)
+        grid, mean, lo, hi = mean_and_band([(s, v) for s, v, _ in curves])
         (line,) = ax.plot(grid, mean, label=f"{label} ({_count(curves)})")
         if len(curves) > 1:
-            ax.fill_between(grid, stacked.min(0), stacked.max(0), color=line.get_color(), alpha=0.2)
+            ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("evaluation return (50 episodes)" if metric == "eval/return_mean" else metric)
     ax.set_title(title or "sdec-trl learning curves")
