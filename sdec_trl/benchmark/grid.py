@@ -245,17 +245,21 @@ SCALES: dict[str, Scale] = {
         alphas=(0.0, 0.5),
         trajectory_system="pendulum",
     ),
-    # about an hour or more on 2 cores: every system, 2 seeds, 10k-step training runs
+    # about an hour on 2 cores: every system and method, one seed, 10k-step training runs;
+    # the feature and alpha sweeps on the noisy pendulum (the drone's, at batch 1024, are
+    # the paper scale's)
     "quick": Scale(
         systems=("pendulum", "pendubot", "quadrotor2d", "cartpole"),
         sigmas=(0.0, 1.0),
-        seeds=(0, 1),
+        seeds=(0,),
         budgets={
             "*": {"total_steps": 10_000, "eval_every": 2_500},
             "npg": {"total_steps": 100_000, "eval_every": 20_000},
         },
         feature_counts=(64, 256, 1024),
+        feature_systems=(("pendulum", 1.0),),
         alphas=(0.0, 0.5),
+        trajectory_system="quadrotor2d",
     ),
     # the paper's budgets and feature counts (days of CPU on one machine: use --address)
     "paper": Scale(
