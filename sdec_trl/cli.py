@@ -229,10 +229,12 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         methods=args.methods,
         studies=args.studies,
         overrides=_parse_overrides(args.set),
+        report_only=args.report_only,
     )
     n, failed = len(result["records"]), len(result["failed"])
+    done = sum(r["status"] == "done" for r in result["records"])
     print(
-        f"benchmark {args.scale}: {n - failed} of {n} trials done, {failed} failed; "
+        f"benchmark {args.scale}: {done} of {n} trials done, {failed} failed; "
         f"{result['results']}, {result['table']}, {len(result['figures'])} figures in {Path(out) / 'figures'}"
     )
     return 1 if failed else 0
@@ -410,6 +412,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="local trials at once (cores)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: write the table, CSV and figures of the trials finished so far",
+    )
     p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser("systems", help="list the built-in systems")

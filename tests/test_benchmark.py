@@ -260,3 +260,16 @@ def test_trial_names_are_readable_and_distinct():
     b = Trial("pendulum", 1.0, "lqr", settings=(("action_cost", 0.5),))
     assert a.name == "pendulum_sigma1_lqr_seed0" and b.name.startswith(a.name + "_")
     assert a != b and a == Trial("pendulum", 1.0, "lqr", studies=frozenset({"noise"}))
+
+
+def test_report_only_writes_the_outputs_of_what_finished(tmp_path, capsys):
+    common = ["--scale", "smoke", "--out", str(tmp_path), "--studies", "table", "--sigmas", "0"]
+    common += ["--no-progress", "--no-figures"]
+    assert main(["benchmark", *common, "--methods", "lqr", "--workers", "1"]) == 0
+    capsys.readouterr()
+    assert main(["benchmark", *common, "--methods", "lqr", "energy", "--report-only"]) == 0
+    out = capsys.readouterr().out
+    assert "pending pendulum sigma=0 energy seed=0" in out and "1 of 2 trials done, 0 failed" in out
+    assert not list(tmp_path.glob("runs/*energy*/trial.json"))  # nothing ran
+    table = (tmp_path / "table.md").read_text()
+    assert "| Energy-based | pending" in table and "| LQR | -1104.6" in table

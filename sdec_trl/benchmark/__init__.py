@@ -49,6 +49,7 @@ def run(
     figures: bool = True,
     progress: bool = True,
     echo=print,
+    report_only: bool = False,
     **grid: Any,
 ) -> dict[str, Any]:
     """Runs a benchmark into the folder ``out``.
@@ -59,6 +60,8 @@ def run(
         address, workers: see :func:`~sdec_trl.benchmark.runner.run_benchmark`.
         figures: write the PNG figures.
         progress, echo: the progress bar and where the per-trial lines go.
+        report_only: run nothing, write the outputs of the finished trials (the others are
+            ``pending``).
         **grid: ``systems``, ``sigmas``, ``seeds``, ``methods``, ``studies``, ``overrides`` of
             :func:`~sdec_trl.benchmark.grid.build_grid`.
 
@@ -69,14 +72,20 @@ def run(
     trials = build_grid(scale, **grid)
     out = Path(out)
     records = run_benchmark(
-        trials, out, address=address, workers=workers, progress=progress, echo=echo
+        trials,
+        out,
+        address=address,
+        workers=workers,
+        progress=progress,
+        echo=echo,
+        report_only=report_only,
     )
     results = write_results(records, out / "results.csv")
     table = write_table(records, trials, out / "table.md")
     paths = []
     if figures:
         paths = write_figures(records, trials, out / "figures", SCALES[scale].trajectory_system)
-    failed = [r for r in records if r["status"] != "done"]
+    failed = [r for r in records if r["status"] == "failed"]
     return {
         "trials": trials,
         "records": records,

@@ -67,15 +67,16 @@ def write_results(records: list[dict[str, Any]], path: str | Path) -> Path:
 
 def _cell(records) -> str:
     done = [r for r in records if r["status"] == "done"]
+    pending = sum(r["status"] == "pending" for r in records)
+    failed = len(records) - len(done) - pending
     if not done:
-        return "failed" if records else ""
+        return ("failed" if failed else "pending") if records else ""
     mean = np.mean([r["final_mean"] for r in done])
     std = np.mean([r["final_std"] for r in done])
     digits = 3 if abs(mean) < 10 else 1
     text = f"{mean:.{digits}f} +- {std:.{digits}f}"
-    if len(done) < len(records):
-        text += f" ({len(records) - len(done)} failed)"
-    return text
+    notes = [f"{n} {what}" for n, what in ((failed, "failed"), (pending, "pending")) if n]
+    return text + (f" ({', '.join(notes)})" if notes else "")
 
 
 def write_table(records: list[dict[str, Any]], trials: list[Trial], path: str | Path) -> Path:

@@ -154,6 +154,8 @@ def _run_safely(trial: Trial, root: str) -> dict[str, Any]:
 
 def _summary_line(record: dict[str, Any]) -> str:
     head = f"{record['system']} sigma={record['sigma']:g} {record['method']} seed={record['seed']}"
+    if record["status"] == "pending":
+        return f"pending {head}"
     if record["status"] != "done":
         return f"FAILED {head}: {record['error']} ({record['run_dir']})"
     how = "skipped (finished before)" if record.get("skipped") else f"{record['wall_s']:.0f} s"
@@ -168,6 +170,7 @@ def run_benchmark(
     workers: int | None = None,
     progress: bool = True,
     echo=print,
+    report_only: bool = False,
 ) -> list[dict[str, Any]]:
     """Runs every trial on Ray; returns one record per trial, in the trials' order.
 
@@ -180,6 +183,8 @@ def run_benchmark(
             machine's cores); each trial runs single-threaded.
         progress (bool): a progress bar over trials with an ETA.
         echo (callable): where the per-trial summary lines go.
+        report_only (bool): run nothing; the unfinished trials get ``status = "pending"`` (to
+            write the table and figures of a benchmark still running, or stopped).
 
     Raises:
         RuntimeError: Ray is not installed (the message says how to install it).
@@ -206,6 +211,18 @@ def run_benchmark(
     say = bar.write if bar is not None else echo
     for i in sorted(records):
         say(_summary_line(records[i]))
+    if report_only:
+        for i in todo:
+            records[i] = {
+                **trials[i].to_dict(),
+                "status": "pending",
+                "error": "not run yet",
+                "run_dir": str(trial_folder(root, trials[i])),
+                "wall_s": float("nan"),
+                "skipped": False,
+            }
+            say(_summary_line(records[i]))
+        todo = []
     if todo:
         started_here = not ray.is_initialized()
         if started_here:
