@@ -20,7 +20,6 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SliceSampler
 from torchrl.envs import TransformedEnv
@@ -34,7 +33,7 @@ from sdec_trl.modules import KoopmanModel
 from sdec_trl.training.checkpoint import load_replay_buffer_state, replay_buffer_state
 from sdec_trl.training.config import DKUCConfig
 from sdec_trl.training.registry import Algorithm, register_algorithm
-from sdec_trl.training.trainer import Trainer
+from sdec_trl.training.trainer import RoundsTrainer
 
 __all__ = ["DKUCTrainer", "make_dkuc_components"]
 
@@ -82,7 +81,7 @@ def make_dkuc_components(config: DKUCConfig, system, device=None) -> dict[str, A
     return {"model": model, "cost": cost, "mpc": mpc, "actor": actor, "loss": loss}
 
 
-class DKUCTrainer(Trainer):
+class DKUCTrainer(RoundsTrainer):
     """Trains the DKUC baseline: a deep Koopman model from interaction, controlled by MPC.
 
     Args:
@@ -144,28 +143,12 @@ class DKUCTrainer(Trainer):
                 strict_length=True,
             ),
         )
-        self.warmup_frames = cfg.warmup_frames
-        self.collector = Collector(
-            env,
-            self.explorer,
-            frames_per_batch=cfg.frames_per_round,
-            total_frames=-1,
-            init_random_frames=self.warmup_frames,
-            device=device,
-            auto_register_policy_transforms=False,
-        )
-        self._batches = iter(self.collector)
-        self.num_updates = 0
-        self._update_credit = 0.0
+        self.build_collector(env, self.explorer)
         self.fitted = False
         self.cost_fit_rmse = float("nan")
 
     def policy(self):
         return self.actor
-
-    @property
-    def updates(self) -> int:
-        return self.num_updates
 
     # ------------------------------------------------------------------ training
     @torch.no_grad()
@@ -207,7 +190,6 @@ class DKUCTrainer(Trainer):
         return windows
 
     def train_round(self) -> dict[str, float]:
-        cfg = self.config
         batch = next(self._batches)
         frames = batch.numel()
         self.frames += frames
@@ -217,9 +199,7 @@ class DKUCTrainer(Trainer):
         metrics: dict[str, float] = {}
         if not self.fitted:
             metrics.update(self._initialise_model())
-        self._update_credit += cfg.updates_per_step * frames
-        n = int(self._update_credit)
-        self._update_credit -= n
+        n = self.updates_due(frames)
         if n:
             windows = self._windows(n)
             terms = []
@@ -289,8 +269,6 @@ class DKUCTrainer(Trainer):
             "optimizer": self.optimizer.state_dict(),
             "replay_buffer": replay_buffer_state(self.replay_buffer),
             **self.collection_state_dict(),
-            "num_updates": self.num_updates,
-            "update_credit": self._update_credit,
             "resets_rng": None if self.resets is None else self.resets.generator.get_state(),
             "fitted": self.fitted,
             "cost_fit_rmse": self.cost_fit_rmse,
@@ -302,8 +280,6 @@ class DKUCTrainer(Trainer):
         self.optimizer.load_state_dict(state["optimizer"])
         load_replay_buffer_state(self.replay_buffer, state["replay_buffer"])
         self.load_collection_state_dict(state)
-        self.num_updates = int(state["num_updates"])
-        self._update_credit = float(state["update_credit"])
         if self.resets is not None:
             self.resets.generator.set_state(state["resets_rng"])
         self.fitted = bool(state["fitted"])

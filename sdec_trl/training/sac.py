@@ -14,7 +14,6 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import RewardScaling, TransformedEnv
 from torchrl.objectives import SoftUpdate
@@ -27,7 +26,7 @@ from sdec_trl.training.components import make_features
 from sdec_trl.training.config import SACConfig
 from sdec_trl.training.fused_update import FusedUpdate
 from sdec_trl.training.registry import Algorithm, register_algorithm
-from sdec_trl.training.trainer import Trainer
+from sdec_trl.training.trainer import RoundsTrainer
 
 __all__ = ["SACTrainer", "make_sac_components"]
 
@@ -71,7 +70,7 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
     return {"actor": actor, "critic": qvalue, "loss": loss, "reward_transform": scaling}
 
 
-class SACTrainer(Trainer):
+class SACTrainer(RoundsTrainer):
     """Trains SDEC-SAC (``features = "rff" | "nystrom"``) or the MLP baseline (``"mlp"``).
 
     Args:
@@ -114,20 +113,7 @@ class SACTrainer(Trainer):
         self.replay_buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer_size, device=device)
         )
-        # the warm-up covers whole collection rounds (the Collector would round it up anyway)
-        self.warmup_frames = cfg.warmup_frames
-        self.collector = Collector(
-            env,
-            self.actor,
-            frames_per_batch=cfg.frames_per_round,
-            total_frames=-1,
-            init_random_frames=self.warmup_frames,
-            device=device,
-            auto_register_policy_transforms=False,
-        )
-        self._batches = iter(self.collector)
-        self.num_updates = 0
-        self._update_credit = 0.0
+        self.build_collector(env, self.actor)
         # loss, gradients, Adam and the Polyak update in one (compiled) function
         self._step = FusedUpdate(
             self.loss,
@@ -140,10 +126,6 @@ class SACTrainer(Trainer):
 
     def policy(self):
         return self.actor
-
-    @property
-    def updates(self) -> int:
-        return self.num_updates
 
     def _update(self, batch) -> torch.Tensor:
         """One gradient step; returns the detached ``_TERMS`` (checked once per round).
@@ -169,9 +151,7 @@ class SACTrainer(Trainer):
         self.replay_buffer.extend(batch.reshape(-1))
         if self.frames <= self.warmup_frames or len(self.replay_buffer) < cfg.batch_size:
             return {}
-        self._update_credit += cfg.updates_per_step * frames
-        n = int(self._update_credit)
-        self._update_credit -= n
+        n = self.updates_due(frames)
         if n == 0:
             return {}
         # one draw of n minibatches (i.i.d. with replacement, as n separate draws would be)
@@ -207,8 +187,6 @@ class SACTrainer(Trainer):
             "target_updater": self.target_updater.state_dict(),
             "replay_buffer": replay_buffer_state(self.replay_buffer),
             **self.collection_state_dict(),
-            "num_updates": self.num_updates,
-            "update_credit": self._update_credit,
         }
 
     def load_algo_state_dict(self, state: dict[str, Any]) -> None:
@@ -217,8 +195,6 @@ class SACTrainer(Trainer):
         self.target_updater.load_state_dict(state["target_updater"])
         load_replay_buffer_state(self.replay_buffer, state["replay_buffer"])
         self.load_collection_state_dict(state)
-        self.num_updates = int(state["num_updates"])
-        self._update_credit = float(state["update_credit"])
 
 
 _TERMS = (

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torchrl.collectors import Collector
 from torchrl.record.loggers import CSVLogger
 
 from sdec_trl.errors import NonFiniteError
@@ -26,7 +27,7 @@ from sdec_trl.systems import SYSTEMS, ControlSystem, is_system_spec, make_system
 from sdec_trl.training.config import TrainConfig
 from sdec_trl.training.run import LOG_NAME, RunDirectory
 
-__all__ = ["Trainer", "TrainingDivergedError", "resolve_device"]
+__all__ = ["RoundsTrainer", "Trainer", "TrainingDivergedError", "resolve_device"]
 
 
 class TrainingDivergedError(NonFiniteError):
@@ -363,3 +364,54 @@ def _kept(run: RunDirectory) -> str:
     if run.checkpoint_path.exists():
         return f"the last good checkpoint is kept at {run.checkpoint_path}"
     return "no checkpoint had been written yet"
+
+
+class RoundsTrainer(Trainer):
+    """A trainer that collects in rounds and updates from a replay buffer (SAC, DKUC).
+
+    Its config has :class:`~sdec_trl.training.config.CollectionRounds` (``num_envs``,
+    ``steps_per_round``, ``warmup_steps``) and ``updates_per_step``. :meth:`build_collector`
+    makes the Collector (uniformly random actions for the warm-up's whole rounds), and
+    :meth:`updates_due` turns the frames of a round into a whole number of updates, carrying the
+    fraction to the next round; the update count and that fraction are in the checkpoint.
+    """
+
+    def build_collector(self, env, policy) -> None:
+        cfg = self.config
+        # the warm-up covers whole collection rounds (the Collector would round it up anyway)
+        self.warmup_frames = cfg.warmup_frames
+        self.collector = Collector(
+            env,
+            policy,
+            frames_per_batch=cfg.frames_per_round,
+            total_frames=-1,
+            init_random_frames=self.warmup_frames,
+            device=self.device,
+            auto_register_policy_transforms=False,
+        )
+        self._batches = iter(self.collector)
+        self.num_updates = 0
+        self._update_credit = 0.0
+
+    @property
+    def updates(self) -> int:
+        return self.num_updates
+
+    def updates_due(self, frames: int) -> int:
+        """Updates owed for ``frames`` new frames at ``updates_per_step`` (the rest carried)."""
+        self._update_credit += self.config.updates_per_step * frames
+        n = int(self._update_credit)
+        self._update_credit -= n
+        return n
+
+    def collection_state_dict(self) -> dict[str, Any]:
+        return {
+            **super().collection_state_dict(),
+            "num_updates": self.num_updates,
+            "update_credit": self._update_credit,
+        }
+
+    def load_collection_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_collection_state_dict(state)
+        self.num_updates = int(state["num_updates"])
+        self._update_credit = float(state["update_credit"])
