@@ -272,16 +272,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         for name in ("critic_hidden", "actor_hidden"):
-            widths = getattr(self, name)
-            if (
-                not isinstance(widths, (tuple, list))
-                or not widths
-                or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in widths)
-            ):
-                raise ValueError(
-                    f"{name} must be one or more integer layer widths >= 1, got {widths!r}."
-                )
-            setattr(self, name, tuple(int(h) for h in widths))
+            setattr(self, name, _layer_widths(name, getattr(self, name)))
         if self.independent_heads and self.features != "rff":
             raise ValueError(
                 "independent_heads needs features='rff' (independent draws per head); Nystrom "
@@ -449,13 +440,7 @@ class DKUCConfig(CollectionRounds, TrainConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         check_int("lift_dim", self.lift_dim, 0)
-        if not isinstance(self.lift_hidden, (tuple, list)) or any(
-            isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.lift_hidden
-        ):
-            raise ValueError(
-                f"lift_hidden must be integer layer widths >= 1, got {self.lift_hidden!r}."
-            )
-        self.lift_hidden = tuple(int(h) for h in self.lift_hidden)
+        self.lift_hidden = _layer_widths("lift_hidden", self.lift_hidden, allow_empty=True)
         for name in (
             "prediction_horizon",
             "batch_size",
@@ -487,6 +472,20 @@ class DKUCConfig(CollectionRounds, TrainConfig):
                 f"num_envs * steps_per_round = {self.frames_per_round} frames): raise "
                 "total_steps or lower warmup_steps."
             )
+
+
+def _layer_widths(name: str, widths, *, allow_empty: bool = False) -> tuple[int, ...]:
+    """Hidden layer widths as a tuple of integers >= 1 (a ValueError naming ``name``)."""
+    if (
+        not isinstance(widths, (tuple, list))
+        or (not widths and not allow_empty)
+        or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in widths)
+    ):
+        many = (
+            "integer layer widths >= 1" if allow_empty else "one or more integer layer widths >= 1"
+        )
+        raise ValueError(f"{name} must be {many}, got {widths!r}.")
+    return tuple(int(h) for h in widths)
 
 
 def field_docs(cls: type) -> dict[str, str]:
