@@ -14,7 +14,13 @@ from sdec_trl.cli import main
 from sdec_trl.envs import DiscountedResets
 from sdec_trl.evaluation import evaluate_policy
 from sdec_trl.losses import LSPELoss, NaturalPolicyGradient
-from sdec_trl.modules import GridCategorical, LogLinearPolicy, action_grid, make_loglinear_actor
+from sdec_trl.modules import (
+    GridCategorical,
+    LogLinearPolicy,
+    action_grid,
+    loglinear,
+    make_loglinear_actor,
+)
 from sdec_trl.training import NPGConfig, NPGTrainer, read_scalar
 from sdec_trl.transforms import RandomFourierFeatures
 
@@ -191,6 +197,21 @@ def test_lspe_bad_input():
 
 # ---------------------------------------------------------------------------- the policy
 SYSTEM = make_system("pendulum", sigma=1.0)
+
+
+def test_log_linear_logits_in_blocks_equal_the_whole_batch(monkeypatch):
+    # a 2-D action grid (the drone: 21 x 21 candidates) is evaluated in bounded blocks
+    drone = make_system("quadrotor2d")
+    feats = RandomFourierFeatures(drone, 16, seed=0)
+    policy = LogLinearPolicy(feats, action_grid(drone, 5))
+    policy.theta.copy_(torch.randn(17, dtype=torch.float64))
+    s = drone.sample_initial_state(12, torch.Generator().manual_seed(0)).reshape(3, 4, -1)
+    whole = policy(s)
+    monkeypatch.setattr(loglinear, "CHUNK_ELEMENTS", 25 * 17 * 5)  # blocks of 5 states
+    blocks = policy(s)
+    assert blocks.shape == (3, 4, 25)
+    torch.testing.assert_close(blocks, whole, rtol=0, atol=0)
+    assert policy(s[:0]).shape == (0, 4, 25)
 
 
 def test_log_linear_probabilities_are_the_normalised_exponentials():

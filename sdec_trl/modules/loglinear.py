@@ -24,6 +24,11 @@ from sdec_trl.transforms import SpectralFeatures
 __all__ = ["GridCategorical", "LogLinearPolicy", "action_grid", "make_loglinear_actor"]
 
 
+#: the largest block of candidate features ``[rows, K, m]`` that :class:`LogLinearPolicy` forms
+#: at once (64 MiB in float32)
+CHUNK_ELEMENTS = 2**24
+
+
 def action_grid(system: ControlSystem, resolution: int | Sequence[int]) -> torch.Tensor:
     """The Cartesian grid of candidate actions over the system's box, ``[K, action_dim]``.
 
@@ -147,8 +152,22 @@ class LogLinearPolicy(nn.Module):
         return self.features.phi(states, actions)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        phi = self.candidate_features(state)
-        return (phi.to(torch.float64) @ self.theta).to(state.dtype)
+        """The logits ``theta^T phi(s, a_k)``, ``[*B, K]``.
+
+        The ``[n, K, m]`` candidate features are evaluated in blocks of at most
+        :data:`CHUNK_ELEMENTS` elements (a 2-D action grid of 21 x 21 candidates with 512
+        features is 18 GB for 20,000 states at once).
+        """
+        batch = state.shape[:-1]
+        flat = state.reshape(-1, state.shape[-1])
+        rows = max(1, CHUNK_ELEMENTS // (self.num_candidates * self.theta.numel()))
+        logits = [
+            (self.candidate_features(chunk).to(torch.float64) @ self.theta).to(state.dtype)
+            for chunk in flat.split(rows)
+        ]
+        if not logits:  # an empty batch
+            return state.new_zeros(*batch, self.num_candidates)
+        return torch.cat(logits).reshape(*batch, self.num_candidates)
 
     def probabilities(self, state: torch.Tensor) -> torch.Tensor:
         """``pi_theta(a_k | s)``, ``[*B, K]``."""
