@@ -10,6 +10,7 @@ the Polyak average train as usual). It checks whether the linear critic's imprec
 goal is the stochastic-gradient fit: it is not (the fit diverges, see RESULTS.md).
 
     python benchmarks/lq_lstsq_head.py [--steps 20000] [--every 50] [--ridge 1e-5] [--seed 0]
+        [--set k=v ...]
 """
 
 import argparse
@@ -99,12 +100,14 @@ def main() -> None:
     parser.add_argument("--ridge", type=float, default=1e-5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sigma", type=float, default=0.5)
+    parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
     args = parser.parse_args()
+    extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     torch.set_num_threads(1)
     system = double_integrator(args.sigma)
     config = make_config(
         "sac", system=system.name, seed=args.seed, total_steps=args.steps,
-        eval_every=args.steps // 4, threads=1,
+        eval_every=args.steps // 4, threads=1, **extra,
     )  # fmt: skip
     LeastSquaresHeadTrainer.every, LeastSquaresHeadTrainer.batch = args.every, args.batch
     LeastSquaresHeadTrainer.ridge = args.ridge

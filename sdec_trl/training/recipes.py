@@ -40,19 +40,27 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
             },
             "nystrom": {"terminate": True, "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0)},
         },
-        # the authors' settings (4096 features, batch 1024, 5000 warm-up steps, reward x10,
-        # termination): -2.56 at 60k steps (one seed) where no cheaper setting tried (512
-        # features with or without termination, reward scaling, bandwidth scales) beat holding
-        # the hover thrust open loop (-21) within 20k steps; about 14 updates/s on one thread
+        # random features: the authors' settings (4096 features, batch 1024, 5000 warm-up
+        # steps, reward x10, termination): -2.56 at 60k steps (one seed) where no cheaper
+        # setting tried (512 features with or without termination, reward scaling, bandwidth
+        # scales) beat holding the hover thrust open loop (-21) within 20k steps; about 14
+        # updates/s on one thread. Nystrom: the same but the default 512 features (= landmarks),
+        # chosen for cost and not measured for learning: with 4096 landmarks each sample is a
+        # 4096 x 4096 projection, under 1 update/s on one thread (1024: about 3/s; 512: 10/s)
         "quadrotor2d": {
-            kind: {
+            "rff": {
                 "num_features": 4096,
                 "batch_size": 1024,
                 "warmup_steps": 5000,
                 "reward_scale": 10.0,
                 "terminate": True,
-            }
-            for kind in ("rff", "nystrom")
+            },
+            "nystrom": {
+                "batch_size": 1024,
+                "warmup_steps": 5000,
+                "reward_scale": 10.0,
+                "terminate": True,
+            },
         },
     },
     "npg": {
