@@ -22,6 +22,7 @@ from sdec_trl.modules import (
     make_loglinear_actor,
 )
 from sdec_trl.training import NPGConfig, NPGTrainer, read_scalar
+from sdec_trl.training.trainer import TrainingDivergedError
 from sdec_trl.transforms import RandomFourierFeatures
 
 
@@ -385,3 +386,18 @@ def test_cli_trains_and_evaluates_algorithm_1(tmp_path, capsys):
     assert main(["train", "--algo", "npg", "--batch-size", "64", "--out", str(tmp_path / "x")]) == 2
     assert "do not apply to --algo npg" in capsys.readouterr().err
     assert math.isfinite(read_scalar(run, "eval/return_mean")[-1][1])
+
+
+def test_a_diverged_lspe_stops_training_with_a_clear_error(tmp_path, monkeypatch):
+    small = dict(samples_per_iteration=1000, num_features=32, total_steps=3000, eval_every=3000)
+    trainer = NPGTrainer(npg_config(**small), tmp_path / "run", progress=False)
+    solve = trainer.lspe.solve
+
+    def exploding(*args, **kwargs):  # what a diverged fixed-point iteration returns
+        solution = solve(*args, **kwargs)
+        solution.weight.mul_(1e300)
+        return solution
+
+    monkeypatch.setattr(trainer.lspe, "solve", exploding)
+    with pytest.raises(TrainingDivergedError, match=r"Algorithm 1 diverged at iteration 1.*logits"):
+        trainer.train()

@@ -23,7 +23,7 @@ from sdec_trl.modules import action_grid, make_loglinear_actor
 from sdec_trl.training.components import make_features
 from sdec_trl.training.config import NPGConfig
 from sdec_trl.training.registry import Algorithm, register_algorithm
-from sdec_trl.training.trainer import Trainer
+from sdec_trl.training.trainer import Trainer, TrainingDivergedError, _kept
 
 __all__ = ["NPGTrainer", "make_npg_components"]
 
@@ -116,11 +116,33 @@ class NPGTrainer(Trainer):
         solution = self.lspe.solve(data, initial=initial)
         self.npg.apply_step(solution.weight)
         self.iteration += 1
+        self._check_policy(data.get("state"), solution)
         metrics = solution.as_dict()
         metrics["npg/iteration"] = float(self.iteration)
         metrics["npg/theta_norm"] = float(self.npg.policy.theta.norm())
         metrics["train/reward_mean"] = float(data.get(("next", "reward")).mean())
         return metrics
+
+    def _check_policy(self, states: torch.Tensor, solution) -> None:
+        """Raises :class:`TrainingDivergedError` when the new policy's logits on this batch's
+        states are not finite (LSPE's fixed-point iteration diverged and the NPG step carried it
+        into ``theta``), instead of a NaN probability at the next collection."""
+        policy = self.npg.policy
+        with torch.no_grad():
+            finite = bool(torch.isfinite(policy(states[:: max(1, len(states) // 256)])).all())
+        if finite:
+            return
+        raise TrainingDivergedError(
+            f"Algorithm 1 diverged at iteration {self.iteration}, frame {self.frames}: the "
+            f"policy's logits are not finite (|theta| = {float(policy.theta.norm()):.3g}; LSPE "
+            f"Bellman residual {float(solution.bellman_residual.max()):.3g}, fixed-point "
+            f"residual {float(solution.fixed_point_residual.max()):.3g}); training stopped and "
+            f"{_kept(self.run)}. Use a smaller step_size, a larger ridge, fewer "
+            "lspe_iterations or fewer / wider features.",
+            function="lspe",
+            phase="training",
+            frame=self.frames,
+        )
 
     def algo_state_dict(self) -> dict[str, Any]:
         return {
