@@ -45,7 +45,7 @@ __all__ = ["SpectralSACLoss"]
 
 
 class SpectralSACLoss(SACLoss):
-    """SAC v2 with a critic ensemble evaluated from one embedding per batch.
+    """SAC v2 with a critic ensemble: every head from one feature evaluation per batch of inputs.
 
     Args:
         actor_network (ProbabilisticActor): a tanh-Gaussian actor over ``(loc, scale)``
@@ -94,7 +94,7 @@ class SpectralSACLoss(SACLoss):
         **kwargs,
     ) -> None:
         critic = getattr(qvalue_network, "module", None)
-        if not all(hasattr(critic, f) for f in ("embed", "head_values", "ensemble_forward")):
+        if not all(hasattr(critic, f) for f in ("values", "ensemble_forward")):
             raise ValueError(
                 "qvalue_network must be a TensorDictModule wrapping a SpectralCritic or an "
                 f"MLPCritic, got {type(critic if critic is not None else qvalue_network).__name__}; "
@@ -190,13 +190,9 @@ class SpectralSACLoss(SACLoss):
             loc, scale = self._actor_net(next_obs)
             noise_next = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device)
             next_action, next_log_prob = tanh_normal_rsample(loc, scale, low, high, noise_next)
-            # one embedding for the logged (s, a) and for (s', a'): the features are fixed
-            emb, emb_reward = critic.embed(
-                torch.cat([x, next_x], 0), torch.cat([action, next_action.to(action.dtype)], 0)
-            )
-            next_q = critic.head_values(
-                emb[batch:],
-                _rows(emb_reward, batch, None),
+            next_q = critic.values(
+                next_x,
+                next_action.to(action.dtype),
                 self.target_qvalue_network_params.get("module"),
             ).min(0)[0]
             next_value = next_q - alpha * next_log_prob
@@ -204,9 +200,7 @@ class SpectralSACLoss(SACLoss):
             target = reward + gamma * (~terminated).to(reward.dtype) * next_value
 
         # critic loss on the logged actions (sum over heads, mean over the batch)
-        q = critic.head_values(
-            emb[:batch], _rows(emb_reward, 0, batch), self.qvalue_network_params.get("module")
-        )
+        q = critic.values(x, action, self.qvalue_network_params.get("module"))
         loss_qvalue = distance_loss(q, target.expand_as(q), loss_function=self.loss_function)
         loss_qvalue = loss_qvalue.sum(0).mean()
         q_detached = q.detach()
@@ -218,10 +212,9 @@ class SpectralSACLoss(SACLoss):
         loc, scale = self._actor_net(obs)
         noise = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device)
         new_action, log_prob_pi = tanh_normal_rsample(loc, scale, low, high, noise)
-        pi_emb, pi_reward = critic.embed(x, new_action)
-        q_pi = critic.head_values(
-            pi_emb, pi_reward, self._cached_detached_qvalue_params.get("module")
-        ).min(0)[0]
+        q_pi = critic.values(x, new_action, self._cached_detached_qvalue_params.get("module")).min(
+            0
+        )[0]
         loss_actor = (alpha * log_prob_pi - q_pi).mean()
         loss_alpha = self._alpha_loss(log_prob_pi.detach()).mean()
         return TensorDict(
@@ -238,7 +231,3 @@ class SpectralSACLoss(SACLoss):
             },
             batch_size=[],
         )
-
-
-def _rows(tensor, start, stop):
-    return None if tensor is None else tensor[start:stop]

@@ -17,7 +17,8 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from sdec_trl.checks import check_int, check_positive, check_real
-from sdec_trl.transforms import SpectralFeatures
+from sdec_trl.modules.fourier_heads import normalized_fourier_heads
+from sdec_trl.transforms import RandomFourierFeatures, SpectralFeatures
 
 __all__ = ["SpectralCritic"]
 
@@ -54,6 +55,9 @@ class SpectralCritic(nn.Module):
             double-Q minimum is a real lower estimate; with shared features (``heads = 1``,
             the default) every head is a least-squares fit of the same targets on the same
             features and at convergence they coincide. :meth:`forward` uses block 0.
+        fuse (bool, optional): let :meth:`values` (what the SAC loss calls) evaluate
+            layer-normalised random features without writing the ``[B, m]`` feature matrix
+            (see :attr:`fused`). Defaults to True.
 
     Examples:
         >>> import torch
@@ -79,6 +83,7 @@ class SpectralCritic(nn.Module):
         discount: float | None = None,
         reward_scale: float = 1.0,
         heads: int = 1,
+        fuse: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(features, SpectralFeatures):
@@ -107,6 +112,20 @@ class SpectralCritic(nn.Module):
         self.head = nn.Linear(m, 1, dtype=dtype)
         if self.normalize:
             self.gain = nn.Parameter(torch.ones(m, dtype=dtype))
+        self.fuse = bool(fuse)
+
+    @property
+    def fused(self) -> bool:
+        """Whether :meth:`values` evaluates the heads by
+        :func:`~sdec_trl.modules.fourier_heads.normalized_fourier_heads` (``fuse`` and
+        layer-normalised random features in one block with ``alpha = 0``)."""
+        return (
+            self.fuse
+            and self.normalize
+            and self.heads == 1
+            and isinstance(self.features, RandomFourierFeatures)
+            and self.features.alpha == 0.0
+        )
 
     @property
     def num_features(self) -> int:
@@ -138,12 +157,7 @@ class SpectralCritic(nn.Module):
         ``params`` has this module's parameter structure with a leading ensemble dimension
         ``N`` (as made by ``LossModule.convert_to_functional(..., expand_dim=N)``).
         """
-        weight = params.get(("head", "weight"))[:, 0]  # [N, m]
-        bias = params.get(("head", "bias"))  # [N, 1]
-        if self.normalize:
-            weight = weight * params.get("gain")
-        if self.scale != 1.0:
-            weight = weight * self.scale
+        weight, bias = self._head_weights(params)
         flat = psi.reshape(-1, psi.shape[-1])
         if self.heads == 1:
             q = torch.addmm(bias.transpose(0, 1), flat, weight.transpose(0, 1))  # [B, N]
@@ -156,6 +170,40 @@ class SpectralCritic(nn.Module):
             q = torch.einsum("bnk,nk->bn", blocks, weight) + bias.transpose(0, 1)
         q = torch.addcmul(reward.reshape(-1, 1), q, q.new_tensor(self.discount))
         return q.transpose(0, 1).reshape(weight.shape[0], *psi.shape[:-1])
+
+    def _head_weights(self, params: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(w * g * scale [N, m], b [N, 1])``: the heads with the gain and scale folded in."""
+        weight = params.get(("head", "weight"))[:, 0]  # [N, m]
+        bias = params.get(("head", "bias"))  # [N, 1]
+        if self.normalize:
+            weight = weight * params.get("gain")
+        if self.scale != 1.0:
+            weight = weight * self.scale
+        return weight, bias
+
+    def values(
+        self, state: torch.Tensor, action: torch.Tensor, params: TensorDictBase
+    ) -> torch.Tensor:
+        """``Q`` of the ``N`` heads stacked in ``params`` at ``(s, a)``: ``[N, *B]``.
+
+        When :attr:`fused`, through
+        :func:`~sdec_trl.modules.fourier_heads.normalized_fourier_heads`, which never writes
+        the ``[B, m]`` features (the same values up to rounding); otherwise :meth:`embed`
+        then :meth:`head_values`.
+        """
+        if not self.fused:
+            psi, reward = self.embed(state, action)
+            return self.head_values(psi, reward, params)
+        features = self.features
+        features._check_inputs(state, action)
+        system = features.system
+        z = system.observe(system.dynamics(state, action)).to(features.omega.dtype)
+        weight, bias = self._head_weights(params)
+        u = normalized_fourier_heads(z, features.omega, features.phase, weight, bias[:, 0])
+        reward = system.reward(state, action).to(u.dtype)
+        if self.reward_scale != 1.0:
+            reward = reward * self.reward_scale
+        return (reward.unsqueeze(-1) + self.discount * u).movedim(-1, 0)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         psi, reward = self.embed(state, action)
@@ -171,5 +219,4 @@ class SpectralCritic(nn.Module):
         self, state: torch.Tensor, action: torch.Tensor, params: TensorDictBase
     ) -> torch.Tensor:
         """``Q`` of ``N`` heads stacked in ``params``, one feature evaluation: ``[N, *B, 1]``."""
-        psi, reward = self.embed(state, action)
-        return self.head_values(psi, reward, params).unsqueeze(-1)
+        return self.values(state, action, params).unsqueeze(-1)

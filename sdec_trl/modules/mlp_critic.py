@@ -82,5 +82,11 @@ class MLPCritic(nn.Module):
         self, observation: torch.Tensor, action: torch.Tensor, params: TensorDictBase
     ) -> torch.Tensor:
         """``Q`` of ``N`` stacked parameter sets: ``[N, *B, 1]``."""
+        return self.values(observation, action, params).unsqueeze(-1)
+
+    def values(
+        self, observation: torch.Tensor, action: torch.Tensor, params: TensorDictBase
+    ) -> torch.Tensor:
+        """``Q`` of ``N`` stacked parameter sets at ``(o, a)``: ``[N, *B]``."""
         x, _ = self.embed(observation, action)
-        return self.head_values(x, None, params).unsqueeze(-1)
+        return self.head_values(x, None, params)

@@ -16,6 +16,24 @@ __all__ = ["RandomFourierFeatures"]
 _UNROLL_MAX_WIDTH = 16
 
 
+def fourier_argument(z: torch.Tensor, omega: torch.Tensor, phase: torch.Tensor) -> torch.Tensor:
+    """``omega^T z + phase + pi / 2``, ``[*B, d] -> [*B, m]``: its sine is the random feature
+    ``cos(omega^T z + phase)`` (torch's CPU sine is several times faster than its cosine).
+
+    Under ``torch.compile`` the product, whose inner dimension ``d`` is tiny, is written as
+    ``d`` multiply-adds, which inductor fuses with the sine and what follows instead of writing
+    ``[B, m]`` from a GEMM that is all memory traffic (8% of a compiled SAC update, m = 512).
+    """
+    d = z.shape[-1]
+    if torch.compiler.is_compiling() and d <= _UNROLL_MAX_WIDTH:
+        arg = phase + 0.5 * math.pi
+        for k in range(d):
+            arg = arg + z[..., k : k + 1] * omega[k]
+        return arg
+    arg = torch.addmm(phase + 0.5 * math.pi, z.reshape(-1, d), omega)
+    return arg.reshape(*z.shape[:-1], omega.shape[-1])
+
+
 class RandomFourierFeatures(SpectralFeatures):
     r"""Random Fourier spectral dynamics embedding ``phi_rf(s, a) = [psi_rf(s, a), r(s, a)]``.
 
@@ -108,18 +126,10 @@ class RandomFourierFeatures(SpectralFeatures):
             z = z.to(omega.dtype)
         if self.alpha != 0.0:
             omega = omega * (1.0 / math.sqrt(1.0 - self.alpha**2))
-        # cos(x) = sin(x + pi/2): torch's CPU sin is several times faster than its cos
-        if torch.compiler.is_compiling() and self.obs_dim <= _UNROLL_MAX_WIDTH:
-            # the product z @ omega has a tiny inner dimension: as obs_dim multiply-adds
-            # inductor fuses it with the sine (and what follows) instead of writing [B, m]
-            # from a GEMM that is all memory traffic (8% of a compiled SAC update, m = 512)
-            arg = phase + 0.5 * math.pi
-            for k in range(self.obs_dim):
-                arg = arg + z[..., k : k + 1] * omega[k]
+        arg = fourier_argument(z, omega, phase)
+        if torch.compiler.is_compiling():
             return self._scaled(arg.sin(), z)
-        arg = torch.addmm(phase + 0.5 * math.pi, z.reshape(-1, self.obs_dim), omega)
-        psi = arg.sin() if needs_graph(z) else arg.sin_()
-        return self._scaled(psi.reshape(*z.shape[:-1], self.num_features), z)
+        return self._scaled(arg.sin() if needs_graph(z) else arg.sin_(), z)
 
     def _scaled(self, psi: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """``psi`` times the Bochner scale ``g_alpha(z) / alpha^d`` (none for ``alpha = 0``)."""
