@@ -634,13 +634,22 @@ def test_missing_target_equilibrium_is_a_clear_error_where_needed():
         ValueError, match=r"controller 'lqr' needs a target equilibrium.*'mass' has none"
     ):
         make_controller("lqr", system)
-    with pytest.raises(ValueError, match=r"'mass' has no target equilibrium"):
+    with pytest.raises(
+        ValueError, match=r"the LQR model needs a target equilibrium.*'mass' has none"
+    ):
         linear_quadratic_model(system)
     with pytest.raises(
         ValueError,
         match=r"controller .ilqr-mpc \(with terminal_cost or replan_with_lqr\). needs a target",
     ):
         make_controller("ilqr-mpc", system)
+    from sdec_trl.baselines.ilqr import ILQR
+    from sdec_trl.baselines.koopman_mpc import fit_quadratic_cost
+
+    with pytest.raises(ValueError, match=r"fit_quadratic_cost .* needs a target equilibrium"):
+        fit_quadratic_cost(system, torch.zeros(4, system.state_dim), torch.zeros(4, 1))
+    with pytest.raises(ValueError, match=r"terminal_weight needs a target equilibrium"):
+        ILQR(system, horizon=5, terminal_weight=torch.eye(system.state_dim))
     with pytest.raises(ValueError, match=r"energy-based controller has no law for system 'mass'"):
         make_controller("energy", system)
     # planners that need no target work: open-loop iLQR, and MPC without the terminal cost

@@ -100,22 +100,13 @@ def _lqr_weights(system: ControlSystem, state_cost, action_cost) -> dict:
     return out
 
 
-def _require_target(system: ControlSystem, controller: str) -> None:
-    if system.target_state is None:
-        raise ValueError(
-            f"controller {controller!r} needs a target equilibrium, but system {system.name!r} "
-            "has none (target_state / target_action are None): build the ControlSystem with "
-            "target_state= and target_action=."
-        )
-
-
 def _make_lqr(
     system: ControlSystem,
     *,
     state_cost: float | Sequence[float] | None = _UNSET,
     action_cost: float | Sequence[float] | None = _UNSET,
 ) -> TensorDictModule:
-    _require_target(system, "lqr")
+    system.require_target("controller 'lqr'")
     return make_lqr_policy(system, **_lqr_weights(system, state_cost, action_cost))
 
 
@@ -137,7 +128,7 @@ def _initial_policy(system: ControlSystem, initial_guess, weights: dict):
         if guess == "target":
             policies.append(None)
         elif guess == "lqr":
-            _require_target(system, "ilqr with initial_guess='lqr'")
+            system.require_target("controller 'ilqr with initial_guess=lqr'")
             model = linear_quadratic_model(system, **weights)
             policies.append(LQRFeedback(system, model.K, model.target_state, model.target_action))
         else:
@@ -199,7 +190,7 @@ def _make_ilqr_mpc(
     initial_policy = _initial_policy(system, initial_guess, weights)
     terminal_weight = gain = restart = None
     if terminal_cost or replan_with_lqr:
-        _require_target(system, "ilqr-mpc (with terminal_cost or replan_with_lqr)")
+        system.require_target("controller 'ilqr-mpc (with terminal_cost or replan_with_lqr)'")
         model = linear_quadratic_model(system, **weights)
         if terminal_cost:
             terminal_weight, gain = model.P, model.K

@@ -162,10 +162,7 @@ class ILQR:
         self.alphas = 0.5 ** torch.arange(steps, dtype=torch.float64)
         n = system.state_dim
         if terminal_weight is not None:
-            if system.target_state is None:
-                raise ValueError(
-                    f"terminal_weight needs a target state, but system {system.name!r} has none."
-                )
+            system.require_target("terminal_weight")
             terminal_weight = torch.as_tensor(terminal_weight, dtype=torch.float64).detach()
             if tuple(terminal_weight.shape) != (n, n) or not bool(
                 torch.isfinite(terminal_weight).all()

@@ -139,11 +139,7 @@ def fit_quadratic_cost(
         >>> cost.obs_weight.round(decimals=4).tolist(), rmse < 1e-6
         ([1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], True)
     """
-    if system.target_state is None:
-        raise ValueError(
-            f"the DKUC cost is fitted about a target, but system {system.name!r} has none "
-            "(build the ControlSystem with target_state= and target_action=)."
-        )
+    system.require_target("fit_quadratic_cost (the cost is fitted about the target)")
     check_positive("min_action_weight", min_action_weight)
     state = state.reshape(-1, system.state_dim)
     action = action.reshape(-1, system.action_dim)

@@ -232,12 +232,7 @@ def linear_quadratic_model(
     """
     if not isinstance(system, ControlSystem):
         raise ValueError(f"system must be a sdec_trl.ControlSystem, got {type(system).__name__}.")
-    if system.target_state is None:
-        raise ValueError(
-            f"system {system.name!r} has no target equilibrium (target_state / target_action "
-            "are None); LQR needs one: build the ControlSystem with target_state= and "
-            "target_action=."
-        )
+    system.require_target("the LQR model")
     x_star = system.target_state.to(dtype)
     u_star = system.target_action.to(dtype)
     with torch.no_grad():

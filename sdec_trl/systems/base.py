@@ -375,6 +375,16 @@ class ControlSystem:
             return state
         return self._observe(state)
 
+    def require_target(self, user: str) -> None:
+        """Raises ``ValueError`` naming ``user`` (what needs it) when the system has no target
+        equilibrium (``target_state`` / ``target_action`` are None)."""
+        if self.target_state is None:
+            raise ValueError(
+                f"{user} needs a target equilibrium, but system {self.name!r} has none "
+                "(target_state / target_action are None): build the ControlSystem with "
+                "target_state= and target_action=."
+            )
+
     @property
     def has_termination(self) -> bool:
         """Whether the system ends episodes on failure."""

@@ -105,11 +105,7 @@ class DKUCTrainer(RoundsTrainer):
 
     def build(self) -> None:
         cfg, system, device = self.config, self.train_system, self.device
-        if system.target_state is None:
-            raise ValueError(
-                f"DKUC fits its MPC cost about a target, but system {system.name!r} has none "
-                "(build the ControlSystem with target_state= and target_action=)."
-            )
+        system.require_target("DKUC (its MPC cost is fitted about the target)")
         base = ControlEnv(system, num_envs=cfg.num_envs, device=device, seed=cfg.seed)
         self.base_env = base
         self.resets = None
