@@ -10,6 +10,10 @@ ceiling (a 256 x 256 x 256 float32 product) and a fused elementwise reference, o
 the ``[B, m]`` matrix (compiled), beside which a feature evaluation can be read.
 
     python benchmarks/fused_heads.py [--threads 2] [--blocks 5] [--updates 20]
+    python benchmarks/fused_heads.py --profile quadrotor2d   # where the fused update's time goes
+
+``--profile SYSTEM`` prints instead torch's profiler table of 10 fused updates at that system's
+paper setting, with inductor's kernels named (``cpp.enable_kernel_profile``).
 """
 
 from __future__ import annotations
@@ -74,14 +78,45 @@ def sine_ms(batch: int, m: int, reps: int = 10) -> float:
     return (time.perf_counter() - t0) / reps * 1e3
 
 
+def replay(name: str):
+    env = make_env(name, num_envs=16, sigma=1.0, seed=0)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000))
+    rb.extend(env.rollout(200, break_when_any_done=False).reshape(-1))
+    return env, rb
+
+
+def profile(name: str) -> None:
+    import torch._inductor.config as inductor_config
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    inductor_config.cpp.enable_kernel_profile = True
+    _, m, batch = next(s for s in SETTINGS if s[0] == name)
+    env, rb = replay(name)
+    update = make_update(env.system, m, True)
+    keys = update.objective.in_keys
+    for _ in range(5):
+        update(rb.sample(batch).select(*keys))
+    samples = [rb.sample(batch).select(*keys) for _ in range(10)]
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        for td in samples:
+            update(td)
+    print(f"# {name}, m = {m}, batch {batch}: 10 fused updates")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--blocks", type=int, default=5)
     parser.add_argument("--updates", type=int, default=20, help="updates per block")
     parser.add_argument("--systems", nargs="*", default=None, help="restrict to these systems")
+    parser.add_argument("--profile", default=None, help="profile the fused update of SYSTEM")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.profile:
+        profile(args.profile)
+        return
     print(
         f"# {args.threads} thread(s), torch {torch.__version__}; GEMM ceiling "
         f"{gemm_gflops():.0f} GFLOP/s (256^3 float32); median ms per update over "
@@ -91,9 +126,7 @@ def main() -> None:
     for name, m, batch in SETTINGS:
         if args.systems and name not in args.systems:
             continue
-        env = make_env(name, num_envs=16, sigma=1.0, seed=0)
-        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000))
-        rb.extend(env.rollout(200, break_when_any_done=False).reshape(-1))
+        env, rb = replay(name)
         updates = {fuse: make_update(env.system, m, fuse) for fuse in (False, True)}
         keys = updates[True].objective.in_keys
         times = {False: [], True: []}
