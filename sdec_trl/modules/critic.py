@@ -144,10 +144,12 @@ class SpectralCritic(nn.Module):
             psi = nn.functional.layer_norm(blocks, (blocks.shape[-1],)).reshape(psi.shape)
         elif self.normalize:
             psi = nn.functional.layer_norm(psi, (psi.shape[-1],))
-        reward = reward.to(psi.dtype)
-        if self.reward_scale != 1.0:
-            reward = reward * self.reward_scale
-        return psi, reward
+        return psi, self._scaled_reward(reward, psi.dtype)
+
+    def _scaled_reward(self, reward: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """``c r(s, a)`` in ``dtype``."""
+        reward = reward.to(dtype)
+        return reward * self.reward_scale if self.reward_scale != 1.0 else reward
 
     def head_values(
         self, psi: torch.Tensor, reward: torch.Tensor, params: TensorDictBase
@@ -200,9 +202,7 @@ class SpectralCritic(nn.Module):
         z = system.observe(system.dynamics(state, action)).to(features.omega.dtype)
         weight, bias = self._head_weights(params)
         u = normalized_fourier_heads(z, features.omega, features.phase, weight, bias[:, 0])
-        reward = system.reward(state, action).to(u.dtype)
-        if self.reward_scale != 1.0:
-            reward = reward * self.reward_scale
+        reward = self._scaled_reward(system.reward(state, action), u.dtype)
         return (reward.unsqueeze(-1) + self.discount * u).movedim(-1, 0)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
