@@ -30,6 +30,7 @@ SAC update spends its time on (benchmarks/RESULTS.md, issue 15).
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from sdec_trl.transforms.random_fourier import fourier_argument
 
@@ -64,6 +65,7 @@ class _NormalizedFourierHeads(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable  # the saved statistics carry no graph: no double backward
     def backward(ctx, grad):
         z, omega, phase, weight, mean, rstd, a = ctx.saved_tensors
         grad_z = grad_weight = grad_bias = None
