@@ -1,6 +1,7 @@
 """The SAC training pipeline: learning, exact resume, run-folder safety, divergence, the CLI."""
 
 import json
+import os
 
 import pytest
 import torch
@@ -325,3 +326,27 @@ def test_each_recipe_beats_the_zero_action_in_a_short_run(tmp_path, system):
     )
     baseline = evaluate_policy(zero, make_system(system))
     assert summary["final_return_mean"] > baseline.mean + 0.5 * abs(baseline.mean)
+
+
+def test_default_threads_take_the_idle_cores(monkeypatch):
+    from sdec_trl.training import trainer as trainer_module
+
+    before = torch.get_num_threads()
+    try:
+        busy = trainer_module._busy_cores()
+        assert busy is None or 0.0 <= busy <= (os.cpu_count() or 1) + 1e-6
+        monkeypatch.setattr(trainer_module.os, "cpu_count", lambda: 2)
+        torch.set_num_threads(2)
+        monkeypatch.setattr(trainer_module, "_busy_cores", lambda: 1.1)  # one core taken
+        assert trainer_module.resolve_threads(None) == 1 == torch.get_num_threads()
+        torch.set_num_threads(2)
+        monkeypatch.setattr(trainer_module, "_busy_cores", lambda: 0.05)  # idle
+        assert trainer_module.resolve_threads(None) == 2
+        monkeypatch.setattr(trainer_module, "_busy_cores", lambda: 2.0)  # all taken: still one
+        assert trainer_module.resolve_threads(None) == 1
+        torch.set_num_threads(2)
+        monkeypatch.setattr(trainer_module, "_busy_cores", lambda: None)  # unreadable
+        assert trainer_module.resolve_threads(None) == 2
+        assert trainer_module.resolve_threads(3) == 3 == torch.get_num_threads()  # as given
+    finally:
+        torch.set_num_threads(before)

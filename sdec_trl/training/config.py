@@ -56,7 +56,8 @@ class TrainConfig:
             protocol's.
         checkpoint_every: frames between two checkpoints (0: at every evaluation only).
         terminate: use the system's optional training-time failure termination.
-        threads: torch intra-op threads (None: torch's default).
+        threads: torch intra-op threads (None: the cores idle when training starts, at most
+            torch's default; see :func:`~sdec_trl.training.trainer.resolve_threads`).
         device: torch device of the run.
     """
 

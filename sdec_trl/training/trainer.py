@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,44 @@ class TrainingDivergedError(NonFiniteError):
     """Training met a non-finite value (a loss, a next state, a reward) and stopped; the last
     good checkpoint is kept. The message names the frame, the phase (training or evaluation),
     the offending function and the checkpoint."""
+
+
+def _busy_cores(window: float = 0.1) -> float | None:
+    """Cores kept busy by everything on the machine over ``window`` seconds (``/proc/stat``),
+    or None where that cannot be read."""
+
+    def sample():
+        with open("/proc/stat") as fh:
+            values = [float(v) for v in fh.readline().split()[1:]]
+        return sum(values), values[3] + (values[4] if len(values) > 4 else 0.0)  # total, idle
+
+    try:
+        total0, idle0 = sample()
+        time.sleep(window)
+        total1, idle1 = sample()
+    except (OSError, ValueError, IndexError):
+        return None
+    if total1 <= total0:
+        return None
+    return (1.0 - (idle1 - idle0) / (total1 - total0)) * (os.cpu_count() or 1)
+
+
+def resolve_threads(requested: int | None) -> int:
+    """Sets and returns torch's intra-op thread count for a run.
+
+    ``requested`` is used as given. ``None`` takes the cores idle when the run starts (busy
+    cores measured over 0.1 s), at most torch's default and at least one: a thread pool with a
+    thread that has no core waits for it at every parallel region (benchmarks/RESULTS.md,
+    "Threads": a 6,000-step pendulum run beside one other single-threaded job took 107 s with
+    two threads, 29 s with one and 27 s by default; 24 s, 27 s and 26 s on the idle machine).
+    """
+    if requested is None:
+        busy = _busy_cores()
+        default = torch.get_num_threads()
+        free = (os.cpu_count() or 1) - busy if busy is not None else default
+        requested = max(1, min(default, round(free)))
+    torch.set_num_threads(requested)
+    return requested
 
 
 def resolve_device(name: str) -> torch.device:
@@ -115,8 +154,7 @@ class Trainer:
         # read-only until everything is built: a launch that fails leaves the folder as it was
         self.run = RunDirectory(run_dir)
         plan = self.run.plan(config, resume=resume, overwrite=overwrite)
-        if config.threads is not None:
-            torch.set_num_threads(config.threads)
+        self.threads = resolve_threads(config.threads)
         torch.manual_seed(config.seed)
         if system is None:
             options = {"terminate": True} if config.terminate else {}
