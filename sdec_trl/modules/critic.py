@@ -197,12 +197,10 @@ class SpectralCritic(nn.Module):
             psi, reward = self.embed(state, action)
             return self.head_values(psi, reward, params)
         features = self.features
-        features._check_inputs(state, action)
-        system = features.system
-        z = system.observe(system.dynamics(state, action)).to(features.omega.dtype)
+        z = features.next_point(state, action).to(features.omega.dtype)
         weight, bias = self._head_weights(params)
         u = normalized_fourier_heads(z, features.omega, features.phase, weight, bias[:, 0])
-        reward = self._scaled_reward(system.reward(state, action), u.dtype)
+        reward = self._scaled_reward(features.system.reward(state, action), u.dtype)
         return (reward.unsqueeze(-1) + self.discount * u).movedim(-1, 0)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -128,11 +128,14 @@ class SpectralFeatures(Transform):
                 f"{tuple(state.shape)} and {tuple(action.shape)}."
             )
 
+    def next_point(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``z = obs(f(s, a))``, the point the features see: ``[*B, obs_dim]``."""
+        self._check_inputs(state, action)
+        return self.system.observe(self.system.dynamics(state, action))
+
     def embed(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(psi(obs(f(s, a))), r(s, a))`` with shapes ``[*B, m]`` and ``[*B]``."""
-        self._check_inputs(state, action)
-        z = self.system.observe(self.system.dynamics(state, action))
-        return self.feature_map(z), self.system.reward(state, action)
+        return self.feature_map(self.next_point(state, action)), self.system.reward(state, action)
 
     def coverage_box(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The box of ``z`` the features are built for (Nystrom: the landmarks' box), if any."""
@@ -150,7 +153,7 @@ class SpectralFeatures(Transform):
             standard deviation of ``z`` in bandwidths (a coordinate far below one is invisible
             to the kernel, one far above it is aliased); ``feature_rms``: ``|psi| / sqrt(m)``.
         """
-        z = self.system.observe(self.system.dynamics(state, action)).to(torch.float64)
+        z = self.next_point(state, action).to(torch.float64)
         flat = z.reshape(-1, z.shape[-1])
         box = self.coverage_box()
         outside = float("nan")
