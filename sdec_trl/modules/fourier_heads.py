@@ -70,9 +70,10 @@ class _NormalizedFourierHeads(torch.autograd.Function):
         z, omega, phase, weight, mean, rstd, a = ctx.saved_tensors
         grad_z = grad_weight = grad_bias = None
         coef = grad * rstd[:, None]  # d loss / d A_h, [B, N]
-        arg = fourier_argument(z, omega, phase)
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[3]:
+            arg = fourier_argument(z, omega, phase)
+            psi = arg.sin()  # recomputed once for both gradients
         if ctx.needs_input_grad[3]:  # sum_b coef_bh (psi_bj - mean_b)
-            psi = arg.sin()
             grad_weight = coef.transpose(0, 1) @ psi - (coef * mean[:, None]).sum(0)[:, None]
         if ctx.needs_input_grad[4]:
             grad_bias = grad.sum(0)
@@ -87,7 +88,7 @@ class _NormalizedFourierHeads(torch.autograd.Function):
             d_psi = coef[:, :1] * weight[0]
             for h in range(1, weight.shape[0]):
                 d_psi = d_psi + coef[:, h : h + 1] * weight[h]
-            d_psi = d_psi + (d_mean / m)[:, None] + (2.0 / m) * d_var[:, None] * arg.sin()
+            d_psi = d_psi + (d_mean / m)[:, None] + (2.0 / m) * d_var[:, None] * psi
             grad_z = _row_dot(d_psi * arg.cos(), omega)
         return grad_z, None, None, grad_weight, grad_bias
 
