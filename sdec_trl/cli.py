@@ -216,21 +216,29 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     except ImportError:
         print(f"sdec-trl benchmark: {benchmark.RAY_MISSING}", file=sys.stderr)
         return 2
-    result = benchmark.run(
-        out,
-        args.scale,
-        address=args.address,
-        workers=args.workers,
-        figures=not args.no_figures,
-        progress=not args.no_progress,
-        systems=args.systems,
-        sigmas=args.sigmas,
-        seeds=args.seeds,
-        methods=args.methods,
-        studies=args.studies,
-        overrides=_parse_overrides(args.set),
-        report_only=args.report_only,
-    )
+    try:
+        result = benchmark.run(
+            out,
+            args.scale,
+            address=args.address,
+            workers=args.workers,
+            figures=not args.no_figures,
+            progress=not args.no_progress,
+            systems=args.systems,
+            sigmas=args.sigmas,
+            seeds=args.seeds,
+            methods=args.methods,
+            studies=args.studies,
+            overrides=_parse_overrides(args.set),
+            report_only=args.report_only,
+        )
+    except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM (BenchmarkTerminated)
+        print(
+            f"sdec-trl benchmark: stopped ({str(err) or 'interrupted'}); its trials were stopped too. "
+            "The same command resumes it (finished trials are skipped).",
+            file=sys.stderr,
+        )
+        return 143 if isinstance(err, benchmark.BenchmarkTerminated) else 130
     n, failed = len(result["records"]), len(result["failed"])
     done = sum(r["status"] == "done" for r in result["records"])
     print(

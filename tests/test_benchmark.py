@@ -216,14 +216,11 @@ def test_a_killed_benchmark_started_again_skips_finished_trials(tmp_path):
         "no trial finished in time: " + (tmp_path / "first_attempt.log").read_text()[-2000:]
     )
     os.killpg(proc.pid, signal.SIGTERM)
-    proc.wait(timeout=60)
+    # The driver stops its trials before it exits (Ray's workers are in process groups of
+    # their own, so nothing else would): after this no worker writes a run folder.
+    assert proc.wait(timeout=60) in (130, 143)
     log.close()
-    for _ in range(120):  # until the Ray workers of that session are gone too
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.25)
+    assert "its trials were stopped too" in (tmp_path / "first_attempt.log").read_text()
     finished = {p.parent.name: p.stat().st_mtime_ns for p in tmp_path.glob("runs/*/trial.json")}
     assert 1 <= len(finished) < 8
     result = run(

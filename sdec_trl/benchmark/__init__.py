@@ -24,13 +24,14 @@ from sdec_trl.benchmark.grid import (
     build_grid,
 )
 from sdec_trl.benchmark.report import write_figures, write_results, write_table
-from sdec_trl.benchmark.runner import RAY_MISSING, run_benchmark, run_trial
+from sdec_trl.benchmark.runner import RAY_MISSING, BenchmarkTerminated, run_benchmark, run_trial
 
 __all__ = [
     "METHODS",
     "PAPER_TABLE",
     "RAY_MISSING",
     "SCALES",
+    "BenchmarkTerminated",
     "Scale",
     "Trial",
     "build_grid",

@@ -11,8 +11,11 @@ cluster at ``address``), reports each as it finishes and never lets one failure 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -22,12 +25,39 @@ import torch
 
 from sdec_trl.benchmark.grid import TRAINED_METHODS, Trial
 
-__all__ = ["RAY_MISSING", "run_benchmark", "run_trial", "trial_folder"]
+__all__ = ["RAY_MISSING", "BenchmarkTerminated", "run_benchmark", "run_trial", "trial_folder"]
 
 RAY_MISSING = (
     "sdec-trl benchmark runs its trials on Ray, which is not installed: "
     'pip install "sdec-trl[benchmark]" (or pip install ray).'
 )
+
+
+class BenchmarkTerminated(KeyboardInterrupt):
+    """The benchmark received SIGTERM; raised in the driver so its trials are stopped first."""
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM raises :class:`BenchmarkTerminated` in the main thread while the trials run.
+
+    Python's default SIGTERM ends the process without running ``finally`` blocks, which left
+    the Ray workers of a killed benchmark running their trials (they are in process groups of
+    their own): a restarted benchmark could then start a trial that an orphan was still
+    writing. Off the main thread (where signals cannot be handled) nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise BenchmarkTerminated(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def trial_folder(root: str | Path, trial: Trial) -> Path:
@@ -162,6 +192,23 @@ def _summary_line(record: dict[str, Any]) -> str:
     return f"{head}: {record['final_mean']:.2f} +- {record['final_std']:.2f}, {how}"
 
 
+def _stop(ray, pending: dict, started_here: bool) -> None:
+    """Ends the trials still running (interrupted benchmark), then the local Ray instance.
+
+    The unfinished trials are force-cancelled (their worker processes killed) and awaited, so
+    that when the driver exits no worker is still writing a run folder; a killed trial keeps
+    its last checkpoint and resumes from it when the benchmark is started again.
+    """
+    for ref in pending:
+        with contextlib.suppress(Exception):
+            ray.cancel(ref, force=True)
+    if pending:
+        with contextlib.suppress(Exception):
+            ray.wait(list(pending), num_returns=len(pending), timeout=30)
+    if started_here:
+        ray.shutdown()
+
+
 def run_benchmark(
     trials: list[Trial],
     root: str | Path,
@@ -235,7 +282,9 @@ def run_benchmark(
             )
         task = ray.remote(num_cpus=1, max_retries=0)(_run_safely)
         pending = {task.remote(trials[i], str(root)): i for i in todo}
-        try:
+        with contextlib.ExitStack() as stack:
+            stack.callback(_stop, ray, pending, started_here)
+            stack.enter_context(_sigterm_interrupts())
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 i = pending.pop(ready[0])
@@ -254,9 +303,6 @@ def run_benchmark(
                 say(_summary_line(record))
                 if bar is not None:
                     bar.update(1)
-        finally:
-            if started_here:
-                ray.shutdown()
     if bar is not None:
         bar.close()
     return [records[i] for i in range(len(trials))]
