@@ -15,6 +15,7 @@ from sdec_trl.transforms.kernels import (
     k_alpha,
     log_p_alpha,
     top_eigenpairs,
+    underflow_cutoff,
 )
 
 from .conftest import SYSTEM_NAMES, devices
@@ -176,6 +177,46 @@ def test_compiled_feature_map_equals_eager_values_and_gradients(alpha):
     grad_eager = torch.autograd.grad(eager.sum(), a)[0]
     grad = torch.autograd.grad(compiled(s, a).sum(), a)[0]
     torch.testing.assert_close(grad, grad_eager, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("grad", [False, True])
+def test_gaussian_kernel_has_no_subnormal_entries_and_is_exact_above_the_cutoff(dtype, grad):
+    # distances from 0 to 30 bandwidths: exp(-d^2 / 2) spans 1 down to far below float64's
+    # smallest normal number, so the plain exponential would return subnormals in both dtypes
+    x = torch.zeros(1, 1, dtype=dtype, requires_grad=grad)
+    y = torch.linspace(0.0, 40.0, 4001, dtype=torch.float64).unsqueeze(-1)
+    k = gaussian_kernel(x, y.to(dtype), 1.0)[0]
+    tiny = torch.finfo(dtype).tiny
+    assert not ((k > 0) & (k < tiny)).any()  # no subnormal numbers
+    exact = torch.exp(-0.5 * y[:, 0] ** 2)  # float64 reference
+    above = exact >= math.exp(underflow_cutoff(dtype)) * 1.01
+    assert above.sum() > 100 and (~above).sum() > 100
+    rtol = 2e-5 if dtype == torch.float32 else 1e-12  # rounding of d^2 times d^2 / 2 <= 44 / 354
+    torch.testing.assert_close(k[above].double(), exact[above], rtol=rtol, atol=0.0)
+    assert (k[exact < math.exp(underflow_cutoff(dtype)) * 0.99] == 0).all()
+    assert float(exact[k.detach() == 0].max()) <= math.sqrt(tiny)  # what was zeroed was tiny
+    if grad:  # d k / d x = (y - x) k: finite everywhere, exact above the cutoff, 0 below
+        (g,) = torch.autograd.grad(k.sum(), x)
+        reference = (y[:, 0] * exact)[above | (exact < math.exp(underflow_cutoff(dtype)) * 0.99)]
+        assert torch.isfinite(g).all()
+        torch.testing.assert_close(g.double()[0, 0], reference.sum(), rtol=rtol, atol=0.0)
+
+
+def test_nystrom_kernel_matrix_of_far_next_states_has_no_subnormal_entries():
+    # next states of random actions on the drone, against its landmarks: without the cutoff
+    # about 5 % of these kernel values are subnormal (benchmarks/nystrom_speed.py)
+    system = make_system("quadrotor2d")
+    nys = NystromFeatures(system, 256, num_landmarks=256, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    low, high = nys.coverage_box()
+    z = low + (high - low) * (2.0 * torch.rand(2048, low.numel(), generator=gen) - 0.5)
+    plain = torch.exp(-0.5 * torch.cdist(nys.standardize(z), nys.standardize(nys.landmarks)) ** 2)
+    tiny = torch.finfo(torch.float32).tiny
+    assert ((plain > 0) & (plain < tiny)).float().mean() > 0.001  # the case is exercised
+    k = nys.gram(z, nys.landmarks)
+    assert not ((k > 0) & (k < tiny)).any()
+    torch.testing.assert_close(k, plain, atol=2 * math.sqrt(tiny), rtol=1e-4)
 
 
 # ---------------------------------------------------------------------------- Nystrom

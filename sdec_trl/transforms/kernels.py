@@ -38,6 +38,7 @@ __all__ = [
     "sample_p_alpha",
     "squared_distances",
     "top_eigenpairs",
+    "underflow_cutoff",
 ]
 
 
@@ -81,19 +82,45 @@ def squared_distances(x: Tensor, y: Tensor) -> Tensor:
     ``[n, m]`` matrix is updated in place (a Gram matrix of 8192 landmarks is 512 MB).
     """
     xx = (x * x).sum(-1, keepdim=True)
-    yy = (y * y).sum(-1).unsqueeze(-2)
-    prod = x @ y.transpose(-1, -2)
+    yy = (y * y).sum(-1, keepdim=True)
+    # [x, |x|^2, 1] . [-2 y, 1, |y|^2] = |x - y|^2 in one product: the [*B, n, m] result is
+    # then only read contiguously (a compiled kernel that also read the d-strided rows of y
+    # for |y|^2 ran scalar, not vectorised: 2.5 ms of a 12 ms SAC update, Nystrom m = 512)
+    xa = torch.cat([x, xx, torch.ones_like(xx)], -1)
+    ya = torch.cat([-2.0 * y, torch.ones_like(yy), yy], -1)
+    prod = xa @ ya.transpose(-1, -2)
     if needs_graph(x, y):
-        return (xx + yy - 2.0 * prod).clamp_min(0.0)
-    return prod.mul_(-2.0).add_(xx).add_(yy).clamp_min_(0.0)
+        return prod.clamp_min(0.0)
+    return prod.clamp_min_(0.0)
+
+
+def underflow_cutoff(dtype: torch.dtype) -> float:
+    """The exponent below which :func:`gaussian_kernel` returns exactly 0: ``log(tiny) / 2``.
+
+    ``exp(-u)`` for ``u`` past ``-log(tiny)`` (87 in float32) is a subnormal number, and
+    subnormal operands slow a CPU's matrix product by an order of magnitude: with the
+    drone's Nystrom features (1024 x 512 kernel values against 512 landmarks, 5.7 % of them
+    subnormal) the projection took 45 ms instead of 3.5 ms (benchmarks/nystrom_speed.py). Values
+    below ``sqrt(tiny)`` (1e-19 in float32, 1e-154 in float64) are set to 0, so that neither
+    they nor their products with the projection are subnormal; the error is below
+    ``sqrt(tiny)`` per entry, far under float32 rounding of any kernel value that matters.
+    """
+    return 0.5 * math.log(torch.finfo(dtype).tiny)
 
 
 def gaussian_kernel(x: Tensor, y: Tensor, bandwidth: float) -> Tensor:
-    """Gaussian kernel matrix ``exp(-|x_i - y_j|^2 / (2 bandwidth^2))``."""
+    """Gaussian kernel matrix ``exp(-|x_i - y_j|^2 / (2 bandwidth^2))``.
+
+    Entries below ``sqrt(tiny)`` of the dtype are exactly 0 (:func:`underflow_cutoff`: no
+    subnormal numbers, which would slow every product with the matrix); their gradient is 0.
+    """
     sq = squared_distances(x, y)
+    cutoff = underflow_cutoff(sq.dtype)
     if needs_graph(x, y):
-        return torch.exp(sq * (-0.5 / bandwidth**2))
-    return sq.mul_(-0.5 / bandwidth**2).exp_()
+        u = sq * (-0.5 / bandwidth**2)
+        return torch.where(u < cutoff, 0.0, torch.exp(u))
+    u = sq.mul_(-0.5 / bandwidth**2)
+    return u.masked_fill_(u < cutoff, -math.inf).exp_()
 
 
 def k_alpha(x: Tensor, y: Tensor, alpha: float, bandwidth: float) -> Tensor:
