@@ -254,7 +254,10 @@ SCALES: dict[str, Scale] = {
         seeds=(0,),
         budgets={
             "*": {"total_steps": 10_000, "eval_every": 2_500},
-            "npg": {"total_steps": 100_000, "eval_every": 20_000},
+            # Algorithm 1 (on-policy, cheap steps) at 5x the others' budget: on the pendulum
+            # its evaluations at 40k and 100k steps differed by 1-2 (quick table, 2026-12-16),
+            # while the drone's 100k steps took 965 s of the table's 3.9 CPU-hours
+            "npg": {"total_steps": 50_000, "eval_every": 10_000},
         },
         feature_counts=(64, 256, 1024),
         feature_systems=(("pendulum", 1.0),),
