@@ -227,6 +227,58 @@ def test_bad_input():
         SpectralCritic(torch.nn.Linear(3, 3))
 
 
+@pytest.mark.parametrize("normalize", [False, True])
+def test_critic_ridge_adds_lambda_times_the_heads_squared_weights(normalize):
+    # L_Q(lambda) = L_Q(0) + lambda sum_j |w_j g c|^2 (w_j the head, g the LayerNorm gain, c
+    # the feature scale), with the same draws; the gradient in w_j differs by
+    # 2 lambda w_j g^2 c^2 and nothing else (the actor's and temperature's losses are the same)
+    lam = 0.37
+    plain, ridge = (
+        spectral_loss(normalize=normalize),
+        spectral_loss(normalize=normalize, critic_ridge=lam),
+    )
+    ridge.load_state_dict(plain.state_dict())
+    params = plain.qvalue_network_params["module"]
+    torch.nn.init.normal_(params["head", "weight"])  # away from the initial zeros
+    ridge.qvalue_network_params["module", "head", "weight"].data.copy_(params["head", "weight"])
+    if normalize:
+        for p in (params, ridge.qvalue_network_params["module"]):
+            p["gain"].data.copy_(torch.linspace(0.5, 2.0, p["gain"].shape[-1]))
+    data = batch()
+    out = {}
+    for name, loss in (("plain", plain), ("ridge", ridge)):
+        torch.manual_seed(5)
+        out[name] = loss(data.clone())
+    w = params["head", "weight"][:, 0].detach()
+    g = params["gain"].detach() if normalize else 1.0
+    c = 3.0 if normalize else 1.0
+    expected = lam * (w * g * c).pow(2).sum()
+    torch.testing.assert_close(out["ridge"]["loss_qvalue"] - out["plain"]["loss_qvalue"], expected)
+    for key in ("loss_actor", "loss_alpha"):
+        torch.testing.assert_close(out["ridge"][key], out["plain"][key])
+    grads = {}
+    for name, loss in (("plain", plain), ("ridge", ridge)):
+        weight = loss.qvalue_network_params["module", "head", "weight"]
+        (grads[name],) = torch.autograd.grad(out[name]["loss_qvalue"], weight)
+    torch.testing.assert_close((grads["ridge"] - grads["plain"])[:, 0], 2 * lam * w * (g * c) ** 2)
+
+
+def test_critic_ridge_is_refused_for_the_mlp_critic_and_when_negative():
+    critic = TensorDictModule(
+        MLPCritic(3, 1, hidden=(16, 16)), in_keys=["observation", "action"], out_keys=["q"]
+    )
+    with pytest.raises(ValueError, match="critic_ridge > 0 needs a SpectralCritic"):
+        SpectralSACLoss(make_actor(ENV.system), critic, critic_ridge=1.0)
+    with pytest.raises(ValueError, match="critic_ridge"):
+        spectral_loss(critic_ridge=-1.0)
+    from sdec_trl.training import SACConfig
+
+    with pytest.raises(ValueError, match="the MLP critic has none"):
+        SACConfig(features="mlp", critic_ridge=1e-3)
+    with pytest.raises(ValueError, match="critic_ridge"):
+        SACConfig(critic_ridge=-1e-3)
+
+
 def test_deepcopy_trains_its_own_parameters():
     loss = spectral_loss("rff")
     twin = copy.deepcopy(loss)

@@ -38,7 +38,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.objectives import SACLoss
 from torchrl.objectives.utils import distance_loss
 
-from sdec_trl.checks import check_int
+from sdec_trl.checks import check_int, check_nonnegative
 from sdec_trl.modules.actor import tanh_normal_parts, tanh_normal_rsample
 
 __all__ = ["SpectralSACLoss"]
@@ -60,6 +60,11 @@ class SpectralSACLoss(SACLoss):
         loss_function (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"`` for the critic.
             Defaults to ``"l2"``.
         alpha_init (float, optional): initial temperature (the authors used 0.1).
+        critic_ridge (float, optional): ``lambda >= 0``: ``L_Q`` gains ``lambda sum_j |w_j|^2``,
+            the ridge of the LSPE objective (:class:`~sdec_trl.losses.LSPELoss`) on each head's
+            weights ``w_j`` over the critic's (normalised, scaled) features, so the fixed
+            point of the critic's fit is the ridge solution instead of the unregularised one.
+            Spectral critics only. Defaults to 0.
         **kwargs: every other keyword of :class:`~torchrl.objectives.SACLoss`
             (``target_entropy``, ``fixed_alpha``, ``min_alpha``, ``max_alpha``, ...).
 
@@ -91,6 +96,7 @@ class SpectralSACLoss(SACLoss):
         num_qvalue_nets: int = 2,
         loss_function: str = "l2",
         alpha_init: float = 0.1,
+        critic_ridge: float = 0.0,
         **kwargs,
     ) -> None:
         critic = getattr(qvalue_network, "module", None)
@@ -109,6 +115,12 @@ class SpectralSACLoss(SACLoss):
         if loss_function not in ("l2", "l1", "smooth_l1"):
             raise ValueError(
                 f"loss_function must be 'l2', 'l1' or 'smooth_l1', got {loss_function!r}."
+            )
+        self.critic_ridge = check_nonnegative("critic_ridge", critic_ridge)
+        if self.critic_ridge and not hasattr(critic, "_head_weights"):
+            raise ValueError(
+                "critic_ridge > 0 needs a SpectralCritic (a ridge on its linear heads), got "
+                f"{type(critic).__name__}."
             )
         net, low, high = tanh_normal_parts(actor_network)
         super().__init__(
@@ -200,9 +212,14 @@ class SpectralSACLoss(SACLoss):
             target = reward + gamma * (~terminated).to(reward.dtype) * next_value
 
         # critic loss on the logged actions (sum over heads, mean over the batch)
-        q = critic.values(x, action, self.qvalue_network_params.get("module"))
+        params = self.qvalue_network_params.get("module")
+        q = critic.values(x, action, params)
         loss_qvalue = distance_loss(q, target.expand_as(q), loss_function=self.loss_function)
         loss_qvalue = loss_qvalue.sum(0).mean()
+        if self.critic_ridge:
+            loss_qvalue = (
+                loss_qvalue + self.critic_ridge * critic._head_weights(params)[0].pow(2).sum()
+            )
         q_detached = q.detach()
         # the priority of each sample, as SACLoss writes it (the largest |TD error| over heads)
         tensordict.set(keys.priority, (q_detached - target).abs().max(0)[0])

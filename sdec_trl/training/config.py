@@ -227,6 +227,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             independent draw; ``num_critics`` times the feature cost) instead of sharing one
             set, on which the heads' least-squares fits coincide and the double-Q minimum
             checks no over-estimation. Random features only.
+        critic_ridge: ridge ``lambda`` on the spectral critic's head weights, added to the
+            critic loss (:class:`~sdec_trl.losses.SpectralSACLoss`); 0 = none. Not for the MLP.
         critic_hidden: hidden widths of the MLP critic (``features = "mlp"``).
         actor_hidden, actor_activation: the actor MLP.
         actor_lr, critic_lr, alpha_lr: Adam learning rates.
@@ -254,6 +256,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     feature_scale: float = 10.0
     num_critics: int = 2
     independent_heads: bool = False
+    critic_ridge: float = 0.0
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
     actor_activation: str = "relu"
@@ -278,6 +281,12 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             raise ValueError(
                 "independent_heads needs features='rff' (independent draws per head); Nystrom "
                 f"features of one Gram matrix are not independent, got {self.features!r}."
+            )
+        check_nonnegative("critic_ridge", self.critic_ridge)
+        if self.critic_ridge and self.features == "mlp":
+            raise ValueError(
+                "critic_ridge is a ridge on the spectral critic's linear heads; the MLP critic "
+                f"has none (features='mlp'), got critic_ridge={self.critic_ridge}."
             )
         for name in (
             "num_critics",

@@ -62,6 +62,7 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         num_qvalue_nets=config.num_critics,
         alpha_init=config.alpha_init,
         loss_function="l2",
+        critic_ridge=config.critic_ridge,
     )
     loss.make_value_estimator(gamma=system.gamma)
     scaling = None
