@@ -99,8 +99,8 @@ def underflow_cutoff(dtype: torch.dtype) -> float:
 
     ``exp(-u)`` for ``u`` past ``-log(tiny)`` (87 in float32) is a subnormal number, and
     subnormal operands slow a CPU's matrix product by an order of magnitude: with the
-    drone's Nystrom features (1024 x 512 kernel values against 512 landmarks, 5.7 % of them
-    subnormal) the projection took 45 ms instead of 3.5 ms (benchmarks/nystrom_speed.py). Values
+    drone's Nystrom features (1024 x 512 kernel values against 512 landmarks, 5.5 % of them
+    subnormal) the projection took 41 ms instead of 3.5 ms (benchmarks/nystrom_speed.py). Values
     below ``sqrt(tiny)`` (1e-19 in float32, 1e-154 in float64) are set to 0, so that neither
     they nor their products with the projection are subnormal; the error is below
     ``sqrt(tiny)`` per entry, far under float32 rounding of any kernel value that matters.
