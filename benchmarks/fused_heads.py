@@ -42,10 +42,13 @@ SETTINGS = [  # (system, m, batch): the default, and the paper's pendubot / dron
 
 
 def make_update(system, m: int, fuse: bool) -> FusedUpdate:
+    return update_for(system, RandomFourierFeatures(system, m, seed=0), fuse=fuse)
+
+
+def update_for(system, features, fuse: bool = True) -> FusedUpdate:
+    """The trainer's compiled SAC update with a spectral critic on ``features``."""
     critic = TensorDictModule(
-        SpectralCritic(
-            RandomFourierFeatures(system, m, seed=0), normalize=True, scale=10.0, fuse=fuse
-        ),
+        SpectralCritic(features, normalize=True, scale=10.0, fuse=fuse),
         in_keys=["state", "action"],
         out_keys=["state_action_value"],
     )

@@ -32,13 +32,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from fused_heads import replay
-from tensordict.nn import TensorDictModule
-from torchrl.objectives import SoftUpdate
+from fused_heads import replay, update_for
 
-from sdec_trl.losses import SpectralSACLoss
-from sdec_trl.modules import SpectralCritic, make_actor
-from sdec_trl.training.fused_update import FusedUpdate
 from sdec_trl.transforms import NystromFeatures, RandomFourierFeatures, kernels
 
 SETTINGS = [("pendulum", 512, 256), ("quadrotor2d", 512, 1024)]
@@ -64,20 +59,6 @@ def as_before(active: bool):
         yield
     finally:
         kernels.gaussian_kernel = saved
-
-
-def make_update(system, features) -> FusedUpdate:
-    critic = TensorDictModule(
-        SpectralCritic(features, normalize=True, scale=10.0),
-        in_keys=["state", "action"],
-        out_keys=["state_action_value"],
-    )
-    torch.manual_seed(0)
-    loss = SpectralSACLoss(make_actor(system), critic, loss_function="l2", alpha_init=0.1)
-    loss.make_value_estimator(gamma=system.gamma)
-    opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
-    terms = ["loss_actor", "loss_qvalue", "loss_alpha"]
-    return FusedUpdate(loss, opt, terms, target_updater=SoftUpdate(loss, tau=0.005))
 
 
 def timed(fn, reps: int) -> float:
@@ -124,7 +105,7 @@ def updates(name: str, m: int, batch: int, blocks: int, reps: int) -> None:
     built = {}
     for key, (plain, features) in variants.items():
         with as_before(plain):
-            update = make_update(env.system, features)
+            update = update_for(env.system, features)
             keys = update.objective.in_keys
             for _ in range(3):
                 update(rb.sample(batch).select(*keys))
