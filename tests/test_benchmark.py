@@ -91,21 +91,6 @@ def test_a_partial_trained_trial_resumes_from_its_checkpoint(tmp_path):
     assert again["skipped"] and again["final_mean"] == record["final_mean"]
 
 
-def test_each_trial_starts_with_an_empty_compile_cache(tmp_path, monkeypatch):
-    # a worker runs trial after trial in one process; without a reset, torch._dynamo's
-    # recompile limit (8) made every later trial's compiled update run eagerly (4-5x slower)
-    import torch
-
-    calls = []
-    monkeypatch.setattr(torch._dynamo, "reset", lambda: calls.append(1))
-    trials = [t for t in build_grid("smoke", methods=["lqr", "energy"], studies=["table"])]
-    for trial in trials:
-        assert run_trial(trial, tmp_path)["status"] == "done"
-    assert len(calls) == len(trials) == 4
-    run_trial(trials[0], tmp_path)  # finished: read back, nothing run, no reset
-    assert len(calls) == 4
-
-
 def _rows(path, names):
     return [dict(zip(names, row)) for row in csv.reader(io.StringIO(path.read_text()))]
 

@@ -119,6 +119,25 @@ def test_compiled_step_equals_backward_adam_and_soft_update(alpha):
     assert step.compiled
 
 
+@pytest.mark.filterwarnings("ignore:.*recompile_limit")
+def test_each_instance_compiles_its_own_graph_past_dynamos_recompile_limit():
+    # runs one after another in one process (a sweep, a benchmark worker): with one shared
+    # code object, instances past dynamo's recompile limit ran eagerly without a word
+    from torch._dynamo.utils import counters
+
+    data = batch()
+    graphs = []
+    with torch._dynamo.config.patch(recompile_limit=1):
+        for _ in range(3):
+            loss = setup()
+            opt, upd = parts(loss)
+            step = FusedUpdate(loss, opt, LOSSES, target_updater=upd)
+            before = counters["stats"]["unique_graphs"]
+            step(data)
+            graphs.append(counters["stats"]["unique_graphs"] - before)
+    assert all(n >= 1 for n in graphs), graphs  # every instance compiled, none fell back
+
+
 def test_torch_adam_takes_over_from_the_state_it_leaves():
     """FusedUpdate's optimizer state is torch.optim.Adam's: it round-trips through
     state_dict and optimizer.step() continues the same run."""

@@ -83,11 +83,6 @@ def run_trial(trial: Trial, root: str | Path) -> dict[str, Any]:
     if marker.exists():
         return {**json.loads(marker.read_text()), "skipped": True}
     torch.set_num_threads(1)
-    # A Ray worker runs trial after trial in one process: each trial's compiled update is a
-    # recompilation of the same code, and after torch._dynamo's recompile limit (8) every
-    # later trial of that worker silently ran eagerly (the drone's update 4-5x slower). The
-    # previous trial's graphs are of no use to this one: start from an empty cache.
-    torch._dynamo.reset()
     t0 = time.perf_counter()
     if trial.trained:
         record = _train(trial, folder)

@@ -24,6 +24,7 @@ over at any point. The gradients are not written to ``.grad``.
 
 from __future__ import annotations
 
+import types
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 
@@ -31,6 +32,24 @@ import torch
 from torchrl.objectives import LossModule, SoftUpdate
 
 __all__ = ["FusedUpdate"]
+
+
+def _own_code(method):
+    """``method`` bound to a copy of its code object: a compilation cache of its own.
+
+    torch._dynamo keeps compiled graphs per code object. Every FusedUpdate's ``_step`` has
+    the same one, so each new instance (a new run in the same process: a sweep, a benchmark
+    worker's next trial) was a recompilation of that code, and after dynamo's recompile limit
+    (8) every later instance silently ran eagerly (a drone trial at 6 updates/s instead of 34).
+    With a code object per instance, each compiles once, and its graphs go with it.
+    """
+    func = method.__func__
+    code = func.__code__.replace()  # an equal but distinct code object
+    copy = types.FunctionType(
+        code, func.__globals__, func.__name__, func.__defaults__, func.__closure__
+    )
+    copy.__qualname__, copy.__kwdefaults__ = func.__qualname__, func.__kwdefaults__
+    return types.MethodType(copy, method.__self__)
 
 
 class FusedUpdate:
@@ -125,7 +144,7 @@ class FusedUpdate:
         self.out_keys = list(loss_keys if out_keys is None else out_keys)
         self._targets = _target_pairs(target_updater.loss_module) if target_updater else None
         self.tau = None if target_updater is None else 1.0 - float(target_updater.eps)
-        self._compiled = torch.compile(self._step) if compile else None
+        self._compiled = torch.compile(_own_code(self._step)) if compile else None
 
     @property
     def compiled(self) -> bool:
