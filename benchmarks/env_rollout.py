@@ -2,7 +2,9 @@
 
 Prints the wall-clock time of a batched rollout (a fixed random action sequence, drawn beforehand
 so that only the env is timed), through TorchRL's ``step_and_maybe_reset`` (what the Collector
-calls) and, for reference, the bare system dynamics alone (the floor set by the physics).
+calls) and, for reference, the bare system dynamics alone (the floor set by the physics). The
+pendubot is also timed with its derivative as it was before issue 15 (item 5: the textbook
+expressions, 45 operations per evaluation, against the closed form of now), in the same run.
 
     python benchmarks/env_rollout.py [--num-envs 4096] [--steps 200] [--threads 1]
 """
@@ -15,6 +17,26 @@ import time
 import torch
 
 from sdec_trl import make_env
+from sdec_trl.systems import pendubot
+
+
+def pendubot_derivative_before(x, tau):
+    """The pendubot's derivative before issue 15 (the same values, more operations)."""
+    p = pendubot
+    th1, th2, dth1, dth2 = x.unbind(-1)
+    c2, s2 = torch.cos(th2), torch.sin(th2)
+    m11 = p.D1 + p.D2 + 2.0 * p.D3 * c2
+    m12 = p.D2 + p.D3 * c2
+    m22 = p.D2
+    h1 = -p.D3 * s2 * dth2 * dth1 - p.D3 * s2 * (dth1 + dth2) * dth2
+    h2 = p.D3 * s2 * dth1 * dth1
+    g1 = p.D4 * p.GRAVITY * torch.cos(th1) + p.D5 * p.GRAVITY * torch.cos(th1 + th2)
+    g2 = p.D5 * p.GRAVITY * torch.cos(th1 + th2)
+    rhs1, rhs2 = tau - h1 - g1, -h2 - g2
+    det = m11 * m22 - m12 * m12
+    ddth1 = (m22 * rhs1 - m12 * rhs2) / det
+    ddth2 = (-m12 * rhs1 + m11 * rhs2) / det
+    return torch.stack([dth1, dth2, ddth1, ddth2], -1)
 
 
 def best_of(fn, repeats):
@@ -42,9 +64,12 @@ def main() -> None:
         f"# {n} envs x {steps} steps, sigma = 1, {args.threads} thread(s), torch {torch.__version__}"
     )
     print(
-        f"{'system':12s} {'env (s)':>9s} {'dynamics only (s)':>18s} {'env steps/s':>14s} {'overhead':>9s}"
+        f"{'system':18s} {'env (s)':>9s} {'dynamics only (s)':>18s} {'env steps/s':>14s} {'overhead':>9s}"
     )
-    for name in args.systems:
+    variants = [(name, None) for name in args.systems]
+    if "pendubot" in args.systems:
+        variants.insert(variants.index(("pendubot", None)), ("pendubot", "before"))
+    for name, variant in variants:
         env = make_env(name, num_envs=n, sigma=1.0, seed=0)
         gen = torch.Generator().manual_seed(0)
         low, high = env.system.action_low.float(), env.system.action_high.float()
@@ -62,11 +87,18 @@ def main() -> None:
                 env.system.reward(s, actions[t])
                 s = env.system.dynamics(s, actions[t])
 
-        run_env()  # warm-up
-        t_env = best_of(run_env, args.repeats)
-        t_dyn = best_of(run_dynamics, args.repeats)
+        now = pendubot._derivative
+        if variant == "before":
+            pendubot._derivative = pendubot_derivative_before
+        try:
+            run_env()  # warm-up
+            t_env = best_of(run_env, args.repeats)
+            t_dyn = best_of(run_dynamics, args.repeats)
+        finally:
+            pendubot._derivative = now
+        label = name if variant is None else f"{name} ({variant})"
         print(
-            f"{name:12s} {t_env:9.3f} {t_dyn:18.3f} {n * steps / t_env:14.3g} {t_env / t_dyn:8.1f}x"
+            f"{label:18s} {t_env:9.3f} {t_dyn:18.3f} {n * steps / t_env:14.3g} {t_env / t_dyn:8.1f}x"
         )
 
 

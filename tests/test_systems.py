@@ -72,6 +72,47 @@ def test_pendubot_energy_check_would_catch_a_wrong_integrator():
     assert float((pendubot.mechanical_energy(x) - e0).abs()) > 1e-4
 
 
+def _pendubot_derivative_by_solve(x, tau):
+    """The textbook ``M(q) q_ddot = [tau, 0] - C(q, q_dot) q_dot - G(q)``, solved by LU."""
+    d1, d2, d3, d4, d5, g = (pendubot.D1, pendubot.D2, pendubot.D3, pendubot.D4, pendubot.D5,
+                             pendubot.GRAVITY)  # fmt: skip
+    th1, th2, w1, w2 = x.unbind(-1)
+    c2, s2 = torch.cos(th2), torch.sin(th2)
+    m = torch.stack(
+        [torch.stack([d1 + d2 + 2 * d3 * c2, d2 + d3 * c2], -1),
+         torch.stack([d2 + d3 * c2, d2 * torch.ones_like(c2)], -1)], -2,
+    )  # fmt: skip
+    c_qdot = torch.stack([-d3 * s2 * w2 * w1 - d3 * s2 * (w1 + w2) * w2, d3 * s2 * w1 * w1], -1)
+    grav = torch.stack(
+        [d4 * g * torch.cos(th1) + d5 * g * torch.cos(th1 + th2), d5 * g * torch.cos(th1 + th2)],
+        -1,
+    )
+    rhs = torch.stack([tau, torch.zeros_like(tau)], -1) - c_qdot - grav
+    qdd = torch.linalg.solve(m, rhs.unsqueeze(-1)).squeeze(-1)
+    return torch.cat([x[..., 2:], qdd], -1)
+
+
+def test_pendubot_closed_form_derivative_equals_the_textbook_solve_with_its_jacobian():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(64, 4, generator=gen, dtype=torch.float64) * torch.tensor(
+        [3.0, 3.0, 10.0, 15.0], dtype=torch.float64
+    )
+    tau = torch.rand(64, generator=gen, dtype=torch.float64) - 0.5
+    torch.testing.assert_close(
+        pendubot._derivative(x, tau), _pendubot_derivative_by_solve(x, tau), rtol=1e-12, atol=1e-12
+    )
+    # the in-place operations keep autograd exact: Jacobians in the state and the torque agree
+    for i in (0, 17, 63):
+        args = (x[i : i + 1], tau[i : i + 1])
+        got = torch.autograd.functional.jacobian(pendubot._derivative, args)
+        want = torch.autograd.functional.jacobian(_pendubot_derivative_by_solve, args)
+        for g_, w_ in zip(got, want, strict=True):
+            torch.testing.assert_close(g_, w_, rtol=1e-10, atol=1e-10)
+    assert torch.autograd.gradcheck(
+        pendubot._derivative, (x[:4].requires_grad_(), tau[:4].requires_grad_())
+    )
+
+
 @pytest.mark.parametrize(
     "name,state",
     [

@@ -22,21 +22,28 @@ SUBSTEPS = 4
 
 
 def _derivative(x, tau):
+    """``[q_dot, M(q)^-1 ([tau, 0] - C(q, q_dot) q_dot - G(q))]``, the 2x2 inverse in closed form.
+
+    With ``c2 = cos(theta2)``: ``M = [[D1 + D2 + 2 D3 c2, D2 + D3 c2], [D2 + D3 c2, D2]]``,
+    ``det M = D1 D2 - D3^2 c2^2`` (> 0), ``C q_dot = D3 sin(theta2) [-theta2_dot (2 theta1_dot +
+    theta2_dot), theta1_dot^2]``. Written with few operations (in place where a temporary is
+    not reused): the RK4 step evaluates this 16 times, and in eager mode each operation costs
+    about the same at the batch sizes of training (tests/test_systems.py checks it against
+    ``torch.linalg.solve`` on the textbook ``M``, ``C`` and ``G``).
+    """
     th1, th2, dth1, dth2 = x.unbind(-1)
-    c2, s2 = torch.cos(th2), torch.sin(th2)
-    m11 = D1 + D2 + 2.0 * D3 * c2
-    m12 = D2 + D3 * c2
-    m22 = D2
-    # C(q, q_dot) q_dot
-    h1 = -D3 * s2 * dth2 * dth1 - D3 * s2 * (dth1 + dth2) * dth2
-    h2 = D3 * s2 * dth1 * dth1
-    g1 = D4 * GRAVITY * torch.cos(th1) + D5 * GRAVITY * torch.cos(th1 + th2)
-    g2 = D5 * GRAVITY * torch.cos(th1 + th2)
-    rhs1 = tau - h1 - g1
-    rhs2 = -h2 - g2
-    det = m11 * m22 - m12 * m12
-    ddth1 = (m22 * rhs1 - m12 * rhs2) / det
-    ddth2 = (-m12 * rhs1 + m11 * rhs2) / det
+    c2 = torch.cos(th2)
+    d3s2 = torch.sin(th2).mul_(D3)
+    g2 = torch.cos(th1 + th2).mul_(D5 * GRAVITY)
+    # rhs = [tau, 0] - C q_dot - G
+    rhs1 = (2.0 * dth1).add_(dth2).mul_(dth2).mul_(d3s2).add_(tau).sub_(g2)
+    rhs1 = rhs1.sub_(torch.cos(th1).mul_(D4 * GRAVITY))
+    rhs2 = (dth1 * dth1).mul_(d3s2).add_(g2).neg_()
+    m12 = (D3 * c2).add_(D2)
+    inv_det = (c2 * c2).mul_(-D3 * D3).add_(D1 * D2).reciprocal_()
+    ddth1 = torch.addcmul(D2 * rhs1, m12, rhs2, value=-1.0).mul_(inv_det)
+    m11 = (2.0 * m12).add_(D1 - D2)
+    ddth2 = torch.addcmul(m11.mul_(rhs2), m12, rhs1, value=-1.0).mul_(inv_det)
     return torch.stack([dth1, dth2, ddth1, ddth2], -1)
 
 
