@@ -349,3 +349,35 @@ def test_td_error_in_keys_and_action_key_are_sacloss_s():
     assert "u" in loss.in_keys
     torch.manual_seed(0)
     torch.testing.assert_close(loss(td)["loss_qvalue"], expected)
+
+
+def test_target_entropy_of_the_config_moves_only_the_temperature_loss():
+    # L_beta = -log(beta) mean(log pi + H): a target lower by 3 adds 3 log(beta) to L_beta, with
+    # the same draws, and leaves the actor's and the critic's losses alone
+    from sdec_trl.training import SACConfig
+    from sdec_trl.training.sac import make_sac_components
+
+    system = ENV.system
+    losses = {}
+    for target in (None, -4.0):
+        config = SACConfig(num_features=32, actor_hidden=(32, 32), target_entropy=target)
+        torch.manual_seed(3)
+        losses[target] = make_sac_components(config, system)["loss"]
+    # the same seeds: the same actor, features and heads
+    assert float(losses[None].target_entropy) == -system.action_dim
+    assert float(losses[-4.0].target_entropy) == -4.0
+    out, data = {}, batch()
+    for target, loss in losses.items():
+        loss.make_value_estimator(gamma=0.97)
+        SoftUpdate(loss, tau=0.01)  # a target updater, as in training
+        torch.manual_seed(5)
+        out[target] = loss(data.clone())
+    log_beta = math.log(0.1)  # alpha_init
+    torch.testing.assert_close(
+        out[-4.0]["loss_alpha"] - out[None]["loss_alpha"],
+        torch.tensor(-log_beta * (-4.0 + system.action_dim)),
+    )
+    for key in ("loss_actor", "loss_qvalue"):
+        torch.testing.assert_close(out[-4.0][key], out[None][key])
+    with pytest.raises(ValueError, match="target_entropy"):
+        SACConfig(target_entropy=float("nan"))

@@ -233,6 +233,9 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         actor_hidden, actor_activation: the actor MLP.
         actor_lr, critic_lr, alpha_lr: Adam learning rates.
         alpha_init: initial temperature.
+        target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
+            ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic
+            learns nearer the deterministic policy that is evaluated.
         tau: Polyak coefficient of the target critic.
         target_update_every: updates between two target updates.
         batch_size: minibatch size.
@@ -264,6 +267,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     critic_lr: float = 3e-4
     alpha_lr: float = 3e-4
     alpha_init: float = 0.1
+    target_entropy: float | None = None
     tau: float = 0.005
     target_update_every: int = 1
     batch_size: int = 256
@@ -307,6 +311,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         ):
             check_positive(name, getattr(self, name))
         check_real("tau", self.tau, low=0.0, high=1.0, low_open=True)
+        if self.target_entropy is not None:
+            check_real("target_entropy", self.target_entropy)
         check_int("warmup_steps", self.warmup_steps, 0)
         self._check_some_update_runs()
 

@@ -61,6 +61,7 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         qvalue,
         num_qvalue_nets=config.num_critics,
         alpha_init=config.alpha_init,
+        target_entropy="auto" if config.target_entropy is None else config.target_entropy,
         loss_function="l2",
         critic_ridge=config.critic_ridge,
     )
