@@ -381,3 +381,29 @@ def test_target_entropy_of_the_config_moves_only_the_temperature_loss():
         torch.testing.assert_close(out[-4.0][key], out[None][key])
     with pytest.raises(ValueError, match="target_entropy"):
         SACConfig(target_entropy=float("nan"))
+
+
+def test_n_step_target_discounts_by_gamma_to_the_steps_to_the_bootstrap_state():
+    # with steps_to_next_obs = k in the batch the target is r + gamma^k (1 - d) V(s') (the
+    # critic's own Q = r + gamma (...) is unchanged): k = 1 is the one-step target itself, and
+    # with the same draws, target - r scales by gamma^(k - 1); actor and temperature unchanged
+    data, gamma = batch(), 0.97
+    out, base = {}, spectral_loss()
+    for steps in (None, 1, 3):
+        loss = spectral_loss()
+        loss.load_state_dict(base.state_dict())
+        loss.make_value_estimator(gamma=gamma)
+        td = data.clone()
+        if steps is not None:
+            td["steps_to_next_obs"] = torch.full((td.shape[0], 1), steps)
+        torch.manual_seed(5)
+        out[steps] = loss(td)
+    for key in ("loss_qvalue", "loss_actor", "loss_alpha", "target_mean"):
+        torch.testing.assert_close(out[1][key], out[None][key])
+    for key in ("loss_actor", "loss_alpha"):
+        torch.testing.assert_close(out[3][key], out[None][key])
+    r = data["next", "reward"].mean()
+    torch.testing.assert_close(
+        out[3]["target_mean"] - r, gamma**2 * (out[None]["target_mean"] - r), rtol=1e-5, atol=1e-5
+    )
+    assert not torch.allclose(out[3]["loss_qvalue"], out[None]["loss_qvalue"])

@@ -2,6 +2,7 @@
 
 import json
 import os
+import tempfile
 
 import pytest
 import torch
@@ -350,3 +351,29 @@ def test_default_threads_take_the_idle_cores(monkeypatch):
         assert trainer_module.resolve_threads(3) == 3 == torch.get_num_threads()  # as given
     finally:
         torch.set_num_threads(before)
+
+
+def test_n_step_returns_sum_the_discounted_rewards_up_to_the_bootstrap_state():
+    from sdec_trl.training.sac import SACTrainer
+
+    n, gamma = 4, make_system("pendulum").gamma
+    cfg = SACConfig(system="pendulum", sigma=1.0, total_steps=400, warmup_steps=200, num_envs=2,
+                    eval_every=400, eval_episodes=2, num_features=32, batch_size=32,
+                    actor_hidden=(16, 16), threads=1, compile=False, n_steps=n)  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = SACTrainer(cfg, tmp, progress=False)
+        b = next(trainer._batches)  # [envs, T], one collection round
+        steps = b["steps_to_next_obs"].reshape(b.shape)
+        reward = b["next", "original_reward"].reshape(b.shape).double()
+        T = b.shape[1]
+        for t in range(T):
+            k = min(n, T - t)  # a round's last steps look ahead less (no episode ends here)
+            assert bool((steps[:, t] == k).all())
+            want = sum(gamma**j * reward[:, t + j] for j in range(k))
+            torch.testing.assert_close(b["next", "reward"].reshape(b.shape)[:, t].double(), want)
+            if t + k < T:  # the bootstrap state is the state k steps later
+                torch.testing.assert_close(b["next", "state"][:, t], b["state"][:, t + k])
+        summary = trainer.train()  # and the updates run on these batches
+        assert summary["frames"] == 400
+    with pytest.raises(ValueError, match="n_steps"):
+        SACConfig(n_steps=0)

@@ -14,7 +14,11 @@ TorchRL's :class:`~torchrl.objectives.SACLoss` states it, with a batch ``(s, a, 
 
 with ``bar Q`` the target critic (Polyak-averaged, :class:`~torchrl.objectives.SoftUpdate`),
 ``d`` the ``terminated`` flag (time-limit truncations bootstrap) and ``bar H`` the target
-entropy (``-action_dim`` by default).
+entropy (``-action_dim`` by default). With n-step returns (Sutton 1988; TorchRL's
+:class:`~torchrl.data.postprocs.MultiStep` on the collected data) the batch's ``r`` is the
+discounted reward sum up to the bootstrap state ``s'``, ``k <= n`` steps ahead, written in
+``steps_to_next_obs`` (the value estimator's key), and the target discounts by ``gamma ** k``.
+The critic's own ``Q(s, a) = r(s, a) + ...`` is unchanged.
 
 What is reused and what differs. SACLoss provides the parameters (functional actor, the
 ``num_qvalue_nets`` critic copies and their targets), the temperature ``log_alpha`` and its
@@ -209,6 +213,11 @@ class SpectralSACLoss(SACLoss):
             ).min(0)[0]
             next_value = next_q - alpha * next_log_prob
             gamma = self.value_estimator.gamma
+            # n-step returns (TorchRL's MultiStep: the reward is the discounted sum up to the
+            # bootstrap state, k steps ahead): gamma ** k, as TorchRL's TD0Estimator
+            steps = tensordict.get(self.value_estimator.tensor_keys.steps_to_next_obs, None)
+            if steps is not None:
+                gamma = gamma ** steps.reshape(batch).to(reward.dtype)
             target = reward + gamma * (~terminated).to(reward.dtype) * next_value
 
         # critic loss on the logged actions (sum over heads, mean over the batch)

@@ -238,6 +238,11 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             learns nearer the deterministic policy that is evaluated.
         tau: Polyak coefficient of the target critic.
         target_update_every: updates between two target updates.
+        n_steps: the critic's target is the n-step return (TorchRL's ``MultiStep`` on each
+            collected round: the discounted rewards of up to ``n`` steps, then the target
+            critic); 1 is the one-step target of SAC. The bootstrapped error of the target is
+            discounted by ``gamma ** n`` instead of ``gamma``; the return is that of the
+            policies that collected the data (no off-policy correction).
         batch_size: minibatch size.
         buffer_size: replay capacity (frames).
         warmup_steps: frames of uniformly random actions before learning starts (rounded up to
@@ -270,6 +275,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     target_entropy: float | None = None
     tau: float = 0.005
     target_update_every: int = 1
+    n_steps: int = 1
     batch_size: int = 256
     buffer_size: int = 1_000_000
     warmup_steps: int = 1_000
@@ -295,6 +301,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         for name in (
             "num_critics",
             "target_update_every",
+            "n_steps",
             "batch_size",
             "buffer_size",
             "steps_per_round",

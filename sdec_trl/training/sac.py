@@ -15,6 +15,7 @@ from typing import Any
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.postprocs import MultiStep
 from torchrl.envs import RewardScaling, TransformedEnv
 from torchrl.objectives import SoftUpdate
 
@@ -115,7 +116,14 @@ class SACTrainer(RoundsTrainer):
         self.replay_buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer_size, device=device)
         )
-        self.build_collector(env, self.actor)
+        postproc = None
+        self._in_keys = list(self.loss.in_keys)
+        if cfg.n_steps > 1:
+            postproc = MultiStep(gamma=system.gamma, n_steps=cfg.n_steps)
+            # the n-step reward sum replaces "reward"; the per-step reward is logged
+            steps_key = self.loss.value_estimator.tensor_keys.steps_to_next_obs
+            self._in_keys += [steps_key, ("next", "original_reward")]
+        self.build_collector(env, self.actor, postproc=postproc)
         # loss, gradients, Adam and the Polyak update in one (compiled) function
         self._step = FusedUpdate(
             self.loss,
@@ -157,7 +165,7 @@ class SACTrainer(RoundsTrainer):
         if n == 0:
             return {}
         # one draw of n minibatches (i.i.d. with replacement, as n separate draws would be)
-        samples = self.replay_buffer.sample(n * cfg.batch_size).select(*self.loss.in_keys)
+        samples = self.replay_buffer.sample(n * cfg.batch_size).select(*self._in_keys)
         samples = samples.reshape(n, cfg.batch_size)
         first = self.num_updates
         terms = torch.stack([self._update(samples[i]) for i in range(n)])  # [n, len(_TERMS)]
@@ -175,7 +183,8 @@ class SACTrainer(RoundsTrainer):
         self.collector.update_policy_weights_()
         metrics = {f"train/{k}": float(v) for k, v in zip(_TERMS, terms.mean(0))}
         metrics["train/updates"] = float(self.num_updates)
-        metrics["train/reward_mean"] = float(samples[-1].get(("next", "reward")).mean())
+        reward_key = ("next", "original_reward" if cfg.n_steps > 1 else "reward")
+        metrics["train/reward_mean"] = float(samples[-1].get(reward_key).mean())
         if self.config.features != "mlp":
             last = samples[-1]
             coverage = self.critic.module.features.coverage(last.get("state"), last.get("action"))

@@ -414,7 +414,7 @@ class RoundsTrainer(Trainer):
     fraction to the next round; the update count and that fraction are in the checkpoint.
     """
 
-    def build_collector(self, env, policy) -> None:
+    def build_collector(self, env, policy, postproc=None) -> None:
         cfg = self.config
         # the warm-up covers whole collection rounds (the Collector would round it up anyway)
         self.warmup_frames = cfg.warmup_frames
@@ -425,6 +425,7 @@ class RoundsTrainer(Trainer):
             total_frames=-1,
             init_random_frames=self.warmup_frames,
             device=self.device,
+            postproc=postproc,
             auto_register_policy_transforms=False,
         )
         self._batches = iter(self.collector)
