@@ -68,7 +68,11 @@ def main() -> None:
         for sigma in args.sigmas:
             system = make_system(name, sigma)
             for ctrl in args.controllers:
-                policy = make_controller(ctrl, system)
+                try:
+                    policy = make_controller(ctrl, system)
+                except ValueError as err:  # e.g. the grid DP on a state of more than 2-D
+                    print(f"{name:12s} {sigma:5.1f} {ctrl:10s} not applicable: {err}", flush=True)
+                    continue
                 result = evaluate_policy(policy, system, num_episodes=args.episodes)
                 paper_key = "ilqr" if ctrl == "ilqr" else ("energy" if ctrl == "energy" else None)
                 paper = PAPER.get((name, sigma), {}).get(paper_key, "") if paper_key else ""

@@ -53,12 +53,17 @@ DEFAULT_OPTIONS: dict[str, dict[str, dict]] = {
     },
     "pendubot": {
         "lqr": {},
-        "ilqr": {"max_iter": 30, "initial_guess": "mpc"},
+        # the cheapest plan of three initial guesses: -2.89 against -3.43 with the MPC guess
+        # alone, the near-optimal reference of benchmarks/RESULTS.md (issue 11, finding 11)
+        "ilqr": {"max_iter": 100, "initial_guess": ("target", "lqr", "mpc")},
+        # horizon 40, re-planning every step: -8.27 against -8.46 with horizon 20 every 2 steps
+        # (sigma 1; chosen on other starts; horizon 100 re-plans worse, -12.5, and the LQR
+        # terminal cost, which asks link 2 to stand up, fails: finding 11)
         "ilqr-mpc": {
-            "horizon": 20,
-            "replan_every": 2,
-            "iterations": 2,
-            "initial_iterations": 50,
+            "horizon": 40,
+            "replan_every": 1,
+            "iterations": 3,
+            "initial_iterations": 100,
             "initial_guess": ("target", "lqr"),
             "terminal_cost": False,
         },
