@@ -25,8 +25,12 @@ __all__ = ["RECIPES", "make_config", "recipe", "recipes_help"]
 #: ``algo -> system -> feature kind (or "*") -> settings``.
 RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "sac": {
-        # the defaults were measured here (benchmarks/RESULTS.md, "SDEC-SAC on the pendulum")
-        "pendulum": {"*": {}},
+        # the defaults were measured here (benchmarks/RESULTS.md, "SDEC-SAC on the pendulum");
+        # random features: 2048 at bandwidth 0.5 resolve the choice of swing the 512 at
+        # bandwidth 1 get wrong from a fifth of the starts: on validation starts (--eval-seed 7)
+        # -143.1 -> -138.8, -141.6 -> -139.4 (sigma 0, seeds 1, 2), -142.4 -> -138.1 (sigma 1,
+        # seed 1) against the DP optimum's -134.4, at 1.25 times the wall-clock (finding 13)
+        "pendulum": {"rff": {"num_features": 2048, "bandwidth": 0.5}},
         # failure termination (falls end the episode) and velocity bandwidths 2 and 3: the
         # critic's over-estimation drops from +120 to +2 at the start states and the 20k-step
         # return from -297 to -19 .. -43 (2 seeds); independent heads stop the upward drift
