@@ -106,7 +106,7 @@ def test_smoke_end_to_end_on_two_ray_workers(smoke):
     out, result = smoke
     assert not result["failed"]
     rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
-    assert len(rows) == len(result["trials"]) == len(build_grid("smoke")) == 26
+    assert len(rows) == len(result["trials"]) == len(build_grid("smoke")) == 27
     assert all(r["status"] == "done" and r["final_mean"] for r in rows)
     table = (out / "table.md").read_text()
     body = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
@@ -270,3 +270,12 @@ def test_report_only_writes_the_outputs_of_what_finished(tmp_path, capsys):
     assert not list(tmp_path.glob("runs/*energy*/trial.json"))  # nothing ran
     table = (tmp_path / "table.md").read_text()
     assert "| Energy-based | pending" in table and "| LQR | -1104.6" in table
+
+
+def test_the_alpha_sweep_runs_at_bandwidth_1_whatever_the_recipe():
+    # the pendulum's random-feature recipe has bandwidth 0.5, at which alpha = 0.5 diverges;
+    # the sweep pins 1 there (its alpha = 0 point included) and keeps the recipe's otherwise
+    alpha = [t for t in build_grid("smoke") if "alpha" in t.studies]
+    rff = [dict(t.settings) for t in alpha if t.method == "sdec-rff"]
+    assert len(rff) == 2 and all(s["bandwidth"] == 1.0 for s in rff)
+    assert all("bandwidth" not in dict(t.settings) for t in alpha if t.method == "sdec-nystrom")

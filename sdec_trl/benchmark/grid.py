@@ -289,6 +289,18 @@ def _applicable(method: str, system: str) -> bool:
     return True
 
 
+def _alpha_bandwidth(method: str, system: str) -> dict[str, Any]:
+    """The alpha sweep runs at bandwidth 1 (where it was measured) whatever the recipe's: the
+    feature scale grows as ``exp(alpha^2 |z|^2 / (2 (1 - alpha^2) bandwidth^2))``, and at the
+    pendulum's random-feature bandwidth of 0.5 the critic diverges from alpha = 0.5 on."""
+    from sdec_trl.training.recipes import recipe
+
+    algo, fixed = TRAINED_METHODS[method]
+    if recipe(algo, system, fixed.get("features")).get("bandwidth", 1.0) == 1.0:
+        return {}  # the recipe's own: the alpha = 0 point stays the table's trial
+    return {"bandwidth": 1.0}
+
+
 def _budget(scale_name: str, scale: Scale, method: str, system: str) -> dict[str, Any]:
     out = dict(scale.budgets.get("*", {}))
     out.update(scale.budgets.get(method, {}))
@@ -384,5 +396,12 @@ def build_grid(
             for method in sdec:
                 for seed in seeds:
                     extra = {"kernel_alpha": alpha} if alpha else {}
-                    add(system, sigma, method, seed, extra, "alpha")
+                    add(
+                        system,
+                        sigma,
+                        method,
+                        seed,
+                        {**_alpha_bandwidth(method, system), **extra},
+                        "alpha",
+                    )
     return [dataclasses.replace(t, studies=frozenset(s)) for t, s in trials.items()]
