@@ -102,6 +102,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     config = make_config(args.algo, **given)
     out = args.out or _default_run_dir(config)
+    stored = Path(out) / "config.json"
+    if args.resume and stored.exists():
+        # a run resumes with its own settings (a recipe may have changed since, or the run
+        # was made from Python); the flags given still override, and the trainer refuses
+        # those that would change the run
+        from sdec_trl.training.config import load_config
+
+        run_config = load_config(stored)
+        if run_config.algo == args.algo:
+            config = dataclasses.replace(run_config, **given)
     trainer = algorithm.trainer_class(
         config, out, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
     )

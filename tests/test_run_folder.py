@@ -430,3 +430,21 @@ def test_pickle_is_not_needed_to_read_a_checkpoint(trained_run):
         if op.name == "GLOBAL"  # torch.save's pickle protocol 2 names every class this way
     }
     assert modules and modules <= {"torch._utils", "torch", "collections"}, modules
+
+
+def test_cli_resume_keeps_the_runs_own_settings_when_the_recipe_changed(tmp_path, monkeypatch):
+    from sdec_trl.training import recipes
+
+    run = tmp_path / "run"
+    assert train_cli(run, steps=400) == 0
+    first = json.loads((run / "config.json").read_text())
+    assert first["bandwidth"] == 0.5  # the pendulum's random-feature recipe
+    # the recipe changes after the run was made (a new version of the library)
+    changed = {**recipes.RECIPES["sac"], "pendulum": {"rff": {"bandwidth": 2.0}}}
+    monkeypatch.setitem(recipes.RECIPES, "sac", changed)
+    assert train_cli(run, "--resume", steps=800) == 0  # resumes with its own bandwidth
+    after = json.loads((run / "config.json").read_text())
+    assert after["bandwidth"] == 0.5 and after["total_steps"] == 800
+    assert RunDirectory(run).load_checkpoint(None)["frames"] == 800
+    # a flag that changes the run is still refused
+    assert train_cli(run, "--resume", "--bandwidth", "2.0", steps=1200) == 2

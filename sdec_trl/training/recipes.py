@@ -102,10 +102,12 @@ def make_config(algo: str = "sac", **settings) -> TrainConfig:
 
     Examples:
         >>> from sdec_trl.training.recipes import make_config
-        >>> make_config("sac", system="pendulum", sigma=1.0).num_features
-        512
+        >>> make_config("sac", system="pendulum", sigma=1.0).num_features  # the recipe's
+        2048
         >>> make_config("sac", system="pendulum", num_features=64).num_features
         64
+        >>> make_config("sac", system="pendulum", features="nystrom").num_features  # defaults
+        512
     """
     cls = get_algorithm(algo).config_class
     fields = {f.name: f for f in dataclasses.fields(cls)}
