@@ -361,7 +361,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="; ".join(f"{a.name}: {a.description}" for a in _algorithms().values()),
     )
     p.add_argument("--out", default=None, help="run folder (default: runs/<algo>_<features>_...)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out, with its own settings (config.json) and the flags given on top",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_config_arguments(p, [a.config_class for a in _algorithms().values()])
