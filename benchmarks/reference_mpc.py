@@ -23,7 +23,7 @@ import torch
 
 from sdec_trl import make_system
 from sdec_trl.baselines import make_controller
-from sdec_trl.baselines.lqr import linear_quadratic_model
+from sdec_trl.baselines.lqr import linear_quadratic_model, lqr_gain
 from sdec_trl.envs import ControlEnv
 from sdec_trl.evaluation import EVAL_SEED, evaluate_policy
 
@@ -34,7 +34,7 @@ def finite_horizon_lq_cost(system, starts: torch.Tensor) -> torch.Tensor:
     A, B, Q, R, N = model.A, model.B, model.Q, model.R, model.N
     P = torch.zeros_like(Q)
     for _ in range(system.horizon):
-        K = torch.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + N.T)
+        K = lqr_gain(A, B, R, P, N)  # the gain of this stage against the cost-to-go after it
         P = Q + A.T @ P @ A - (A.T @ P @ B + N) @ K
     error = system.state_error(starts.to(P), model.target_state)
     return torch.einsum("bi,ij,bj->b", error, P, error)
