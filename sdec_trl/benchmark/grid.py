@@ -293,11 +293,11 @@ def _alpha_bandwidth(method: str, system: str) -> dict[str, Any]:
     """The alpha sweep runs at bandwidth 1 (where it was measured) whatever the recipe's: the
     feature scale grows as ``exp(alpha^2 |z|^2 / (2 (1 - alpha^2) bandwidth^2))``, and at the
     pendulum's random-feature bandwidth of 0.5 the critic diverges from alpha = 0.5 on."""
-    from sdec_trl.training.recipes import recipe
+    from sdec_trl.training.recipes import make_config
 
     algo, fixed = TRAINED_METHODS[method]
-    if recipe(algo, system, fixed.get("features")).get("bandwidth", 1.0) == 1.0:
-        return {}  # the recipe's own: the alpha = 0 point stays the table's trial
+    if make_config(algo, system=system, **fixed).bandwidth == 1.0:
+        return {}  # the run's own: the alpha = 0 point stays the table's trial
     return {"bandwidth": 1.0}
 
 
@@ -392,16 +392,10 @@ def build_grid(
                         add(system, sigma, method, seed, {"num_features": m}, "features")
     if "alpha" in studies and sc.feature_systems:
         system, sigma = sc.feature_systems[0]
+        pinned = {method: _alpha_bandwidth(method, system) for method in sdec}
         for alpha in sc.alphas:
             for method in sdec:
+                settings = {**pinned[method], **({"kernel_alpha": alpha} if alpha else {})}
                 for seed in seeds:
-                    extra = {"kernel_alpha": alpha} if alpha else {}
-                    add(
-                        system,
-                        sigma,
-                        method,
-                        seed,
-                        {**_alpha_bandwidth(method, system), **extra},
-                        "alpha",
-                    )
+                    add(system, sigma, method, seed, settings, "alpha")
     return [dataclasses.replace(t, studies=frozenset(s)) for t, s in trials.items()]
