@@ -17,24 +17,21 @@ import argparse
 import torch
 from tensordict.nn import TensorDictModule
 
-from sdec_trl import make_system
 from sdec_trl.baselines import make_controller
 from sdec_trl.evaluation import EVAL_SEED, evaluate_policy
-from sdec_trl.training.config import load_config
-from sdec_trl.training.registry import load_run_policy
+from sdec_trl.training.registry import get_algorithm, load_run_policy
 from sdec_trl.training.run import RunDirectory
-from sdec_trl.training.sac import make_sac_components
 
 
-def critic_greedy_policy(run_dir, grid: int) -> TensorDictModule:
-    """The run's critic, maximised over a grid of actions (the double-Q minimum)."""
-    run = RunDirectory(run_dir)
-    config = load_config(run.config_path)
+def actor_and_critic_greedy(run_dir, grid: int):
+    """The run's actor and its critic maximised over a grid of actions (the double-Q minimum),
+    from one read of the checkpoint; with the run's system, config and frames."""
+    _, system, config, frames = load_run_policy(run_dir)  # checks the run and its checkpoint
     if config.algo != "sac" or config.features == "mlp":
         raise ValueError(f"{run_dir}: a SDEC-SAC run (spectral critic) is needed.")
-    system = make_system(config.system, config.sigma)
-    parts = make_sac_components(config, system)
-    parts["loss"].load_state_dict(run.load_checkpoint(None)["algo"]["loss"])
+    algorithm = get_algorithm(config.algo)
+    parts = algorithm.make_components(config, system)
+    algorithm.load_policy(parts, RunDirectory(run_dir).load_checkpoint(None)["algo"])
     critic = parts["critic"].module
     params = parts["loss"].qvalue_network_params.get("module")
     unit = torch.linspace(0.0, 1.0, grid)
@@ -53,7 +50,8 @@ def critic_greedy_policy(run_dir, grid: int) -> TensorDictModule:
             q = critic.values(s, a, params).min(0)[0].reshape(n, k)
         return actions.to(state)[q.argmax(1)]
 
-    return TensorDictModule(greedy, in_keys=["state"], out_keys=["action"])
+    policy = TensorDictModule(greedy, in_keys=["state"], out_keys=["action"])
+    return parts["actor"], policy, system, config, frames
 
 
 def main() -> None:
@@ -65,9 +63,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     for run in args.runs:
-        actor, system, config, frames = load_run_policy(run)
+        actor, policy, system, config, frames = actor_and_critic_greedy(run, args.grid)
         by_actor = evaluate_policy(actor, system, seed=args.eval_seed)
-        greedy = evaluate_policy(critic_greedy_policy(run, args.grid), system, seed=args.eval_seed)
+        greedy = evaluate_policy(policy, system, seed=args.eval_seed)
         print(
             f"{run} ({config.system}, sigma {config.sigma:g}, {frames} frames, eval seed "
             f"{args.eval_seed}): actor {by_actor.mean:.3f}, critic-greedy {greedy.mean:.3f} "
