@@ -48,7 +48,7 @@ def double_integrator(sigma: float = 1.0) -> ControlSystem:
         sample_initial_state=_s0, action_low=[-1.0], action_high=[1.0],
         noise_std=[0.0, sigma * DT], horizon=100, dt=DT, gamma=0.99,
         observation_low=[-2.0, -2.0], observation_high=[2.0, 2.0],
-        target_state=[0.0, 0.0], target_action=[0.0],
+        target_state=[0.0, 0.0], target_action=[0.0], reward_max=0.0,
     )  # fmt: skip
 
 

@@ -181,3 +181,31 @@ def test_state_error_wraps_only_the_angle_coordinates():
 def test_angle_coordinates_are_validated_at_construction(value, match):
     with pytest.raises(ValueError, match=match):
         build(angle_coordinates=value)
+
+
+def test_reward_max_bounds_the_probe_rewards_and_the_failure_reward():
+    assert build().reward_max is None
+    assert build(reward_max=0.0).reward_max == 0.0
+    # the probe batch's rewards lie above -0.5 ** 2 - 0.01 = -0.26
+    with pytest.raises(ValueError, match="reward_max"):
+        build(reward_max=-1.0)
+    with pytest.raises(ValueError, match="reward_max"):
+        build(reward_max=math.inf)
+    with pytest.raises(ValueError, match="termination_reward .* exceeds reward_max"):
+        build(
+            reward_max=0.0,
+            termination=lambda s: s[..., 0].abs() > 10,
+            termination_reward=1.0,
+        )
+
+
+def test_builtin_systems_declare_their_rewards_costs():
+    from sdec_trl.systems import SYSTEMS, make_system
+
+    for name in SYSTEMS:
+        system = make_system(name)
+        assert system.reward_max == 0.0, name
+        state = system.sample_initial_state(256, torch.Generator().manual_seed(0))
+        low, high = system.action_low.float(), system.action_high.float()
+        action = low + (high - low) * torch.rand(256, system.action_dim)
+        assert (system.reward(state, action) <= 0).all(), name

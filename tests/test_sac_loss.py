@@ -407,3 +407,44 @@ def test_n_step_target_discounts_by_gamma_to_the_steps_to_the_bootstrap_state():
         out[3]["target_mean"] - r, gamma**2 * (out[None]["target_mean"] - r), rtol=1e-5, atol=1e-5
     )
     assert not torch.allclose(out[3]["loss_qvalue"], out[None]["loss_qvalue"])
+
+
+def test_value_max_clips_the_bootstrapped_value_before_the_entropy_term():
+    # a target critic far above the cap: target = r + gamma (1 - d) (cap - alpha log pi'), so
+    # two caps below every bar Q differ by gamma (cap1 - cap2) per live sample, with the same
+    # draws; a cap above every bar Q changes nothing; the actor's loss never changes
+    data, gamma = batch(), 0.97
+    base = spectral_loss()
+    base.target_qvalue_network_params["module", "head", "bias"].data.fill_(1e3)
+    out = {}
+    for cap in (None, 1e9, 0.0, -5.0):
+        loss = spectral_loss(value_max=cap)
+        loss.load_state_dict(base.state_dict())
+        torch.manual_seed(5)
+        out[cap] = loss(data.clone())
+    live = (~data["next", "terminated"]).float().mean()
+    for key in ("loss_qvalue", "loss_actor", "loss_alpha", "target_mean"):
+        torch.testing.assert_close(out[1e9][key], out[None][key])
+    torch.testing.assert_close(
+        out[0.0]["target_mean"] - out[-5.0]["target_mean"], gamma * 5.0 * live
+    )
+    assert out[0.0]["target_mean"] < out[None]["target_mean"] - 100
+    torch.testing.assert_close(out[0.0]["loss_actor"], out[None]["loss_actor"])
+    with pytest.raises(ValueError, match="value_max"):
+        spectral_loss(value_max=float("nan"))
+
+
+def test_value_cap_of_the_config_is_the_scaled_reward_bound_over_one_minus_gamma():
+    from sdec_trl.training import SACConfig
+    from sdec_trl.training.sac import make_sac_components
+
+    config = SACConfig(num_features=32, actor_hidden=(32, 32), value_cap=True, reward_scale=3.0)
+    assert make_sac_components(config, ENV.system)["loss"].value_max == 0.0
+    assert make_sac_components(SACConfig(num_features=32), ENV.system)["loss"].value_max is None
+    shifted = copy.copy(ENV.system)
+    shifted.reward_max = 0.5
+    loss = make_sac_components(config, shifted)["loss"]
+    assert loss.value_max == pytest.approx(3.0 * 0.5 / (1 - ENV.system.gamma))
+    shifted.reward_max = None
+    with pytest.raises(ValueError, match="value_cap=True needs a bound on the rewards"):
+        make_sac_components(config, shifted)

@@ -18,7 +18,11 @@ entropy (``-action_dim`` by default). With n-step returns (Sutton 1988; TorchRL'
 :class:`~torchrl.data.postprocs.MultiStep` on the collected data) the batch's ``r`` is the
 discounted reward sum up to the bootstrap state ``s'``, ``k <= n`` steps ahead, written in
 ``steps_to_next_obs`` (the value estimator's key), and the target discounts by ``gamma ** k``.
-The critic's own ``Q(s, a) = r(s, a) + ...`` is unchanged.
+The critic's own ``Q(s, a) = r(s, a) + ...`` is unchanged. With ``value_max`` (a bound the
+rewards give: ``r <= r_max`` makes every discounted return ``<= r_max / (1 - gamma)``) the
+bootstrapped ``min_j bar Q_j(s', a')`` is clipped at it before the entropy term: the Bellman
+operator maps functions below the bound to functions below it, so the clip removes only
+estimation error, and an upward drift of the critic cannot feed itself through the target.
 
 What is reused and what differs. SACLoss provides the parameters (functional actor, the
 ``num_qvalue_nets`` critic copies and their targets), the temperature ``log_alpha`` and its
@@ -42,7 +46,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.objectives import SACLoss
 from torchrl.objectives.utils import distance_loss
 
-from sdec_trl.checks import check_int, check_nonnegative
+from sdec_trl.checks import check_int, check_nonnegative, check_real
 from sdec_trl.modules.actor import tanh_normal_parts, tanh_normal_rsample
 
 __all__ = ["SpectralSACLoss"]
@@ -69,6 +73,9 @@ class SpectralSACLoss(SACLoss):
             weights ``w_j`` over the critic's (normalised, scaled) features, so the fixed
             point of the critic's fit is the ridge solution instead of the unregularised one.
             Spectral critics only. Defaults to 0.
+        value_max (float, optional): an upper bound on the (hard) value, e.g.
+            ``reward_scale * reward_max / (1 - gamma)``; the target critic's
+            ``min_j bar Q_j(s', a')`` is clipped at it. ``None`` (the default) clips nothing.
         **kwargs: every other keyword of :class:`~torchrl.objectives.SACLoss`
             (``target_entropy``, ``fixed_alpha``, ``min_alpha``, ``max_alpha``, ...).
 
@@ -101,6 +108,7 @@ class SpectralSACLoss(SACLoss):
         loss_function: str = "l2",
         alpha_init: float = 0.1,
         critic_ridge: float = 0.0,
+        value_max: float | None = None,
         **kwargs,
     ) -> None:
         critic = getattr(qvalue_network, "module", None)
@@ -126,6 +134,7 @@ class SpectralSACLoss(SACLoss):
                 "critic_ridge > 0 needs a SpectralCritic (a ridge on its linear heads), got "
                 f"{type(critic).__name__}."
             )
+        self.value_max = None if value_max is None else check_real("value_max", value_max)
         net, low, high = tanh_normal_parts(actor_network)
         super().__init__(
             actor_network,
@@ -211,6 +220,8 @@ class SpectralSACLoss(SACLoss):
                 next_action.to(action.dtype),
                 self.target_qvalue_network_params.get("module"),
             ).min(0)[0]
+            if self.value_max is not None:
+                next_q = next_q.clamp_max(self.value_max)
             next_value = next_q - alpha * next_log_prob
             gamma = self.value_estimator.gamma
             # n-step returns (TorchRL's MultiStep: the reward is the discounted sum up to the

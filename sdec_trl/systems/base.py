@@ -90,6 +90,10 @@ class ControlSystem:
             failed step ends the episode (``terminated``).
         termination_reward (float, optional): the reward of a failed step, replacing
             ``r(s, a)`` for that step. ``None`` keeps ``r(s, a)``.
+        reward_max (float, optional): an upper bound on every reward, ``r(s, a) <= reward_max``
+            for all states and actions (and ``termination_reward <= reward_max``), e.g. 0 for
+            a cost. Then no discounted return exceeds ``reward_max / (1 - gamma)``, a bound a
+            learner may use (the SAC option ``value_cap``). ``None``: no bound is known.
         observation_low (sequence of float, optional): lower corner of a box holding the
             observations of interest (e.g. the default distribution of Nystrom landmarks).
         observation_high (sequence of float, optional): its upper corner.
@@ -137,6 +141,7 @@ class ControlSystem:
         observe: Callable[[Tensor], Tensor] | None = None,
         termination: Callable[[Tensor], Tensor] | None = None,
         termination_reward: float | None = None,
+        reward_max: float | None = None,
         observation_low: Sequence[float] | None = None,
         observation_high: Sequence[float] | None = None,
         target_state: Sequence[float] | None = None,
@@ -166,6 +171,13 @@ class ControlSystem:
                 raise ValueError(f"termination_reward must be finite, got {termination_reward!r}.")
             if termination is None:
                 raise ValueError("termination_reward was given without a termination function.")
+        if reward_max is not None:
+            check_real("reward_max", reward_max)
+            if termination_reward is not None and float(termination_reward) > float(reward_max):
+                raise ValueError(
+                    f"termination_reward ({termination_reward}) exceeds reward_max ({reward_max}): "
+                    "reward_max must bound every reward."
+                )
 
         self.name = name
         self.description = description
@@ -175,6 +187,7 @@ class ControlSystem:
         self.dt = float(dt)
         self.gamma = float(gamma)
         self.termination_reward = None if termination_reward is None else float(termination_reward)
+        self.reward_max = None if reward_max is None else float(reward_max)
         self._dynamics = dynamics
         self._reward = reward
         self._observe = observe
@@ -237,6 +250,11 @@ class ControlSystem:
         rew = self.reward(state, action)
         self._check_unchanged("reward(state, action)", (state, action), probe)
         self._check_tensor(rew, "reward(state, action)", (b,), "(batch,)")
+        if self.reward_max is not None and (rew > self.reward_max).any():
+            raise ValueError(
+                f"reward(state, action) returned {rew.max().item():g} on the probe batch, above "
+                f"reward_max = {self.reward_max:g}: reward_max must bound every reward."
+            )
         obs = self.observe(state)
         self._check_unchanged("observe(state)", (state,), probe[:1])
         if not isinstance(obs, Tensor) or obs.dim() != 2 or obs.shape[0] != b:

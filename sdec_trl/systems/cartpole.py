@@ -80,6 +80,7 @@ def make_cartpole(sigma: float = 0.0) -> ControlSystem:
         action_dim=1,
         dynamics=dynamics,
         reward=reward,
+        reward_max=0.0,  # a cost: every reward is <= 0
         observe=observe,
         sample_initial_state=sample_initial_state,
         action_low=[-1.0],

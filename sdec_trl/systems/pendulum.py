@@ -55,6 +55,7 @@ def make_pendulum(sigma: float = 0.0) -> ControlSystem:
         action_dim=1,
         dynamics=dynamics,
         reward=reward,
+        reward_max=0.0,  # a cost: every reward is <= 0
         observe=observe,
         sample_initial_state=sample_initial_state,
         action_low=[-MAX_TORQUE],

@@ -80,6 +80,7 @@ def make_quadrotor2d(sigma: float = 0.0, terminate: bool = False) -> ControlSyst
         action_dim=2,
         dynamics=dynamics,
         reward=reward,
+        reward_max=0.0,  # a cost: every reward is <= 0
         observe=observe,
         sample_initial_state=sample_initial_state,
         action_low=[-1.0, -1.0],

@@ -229,6 +229,10 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             checks no over-estimation. Random features only.
         critic_ridge: ridge ``lambda`` on the spectral critic's head weights, added to the
             critic loss (:class:`~sdec_trl.losses.SpectralSACLoss`); 0 = none. Not for the MLP.
+        value_cap: clip the target critic's next-state value at the largest discounted return
+            the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (0 for the built-in
+            systems, whose rewards are costs), so an over-estimating critic cannot raise its own
+            targets above what any policy can earn. Needs the system's ``reward_max``.
         critic_hidden: hidden widths of the MLP critic (``features = "mlp"``).
         actor_hidden, actor_activation: the actor MLP.
         actor_lr, critic_lr, alpha_lr: Adam learning rates.
@@ -265,6 +269,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     num_critics: int = 2
     independent_heads: bool = False
     critic_ridge: float = 0.0
+    value_cap: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
     actor_activation: str = "relu"

@@ -65,12 +65,26 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         target_entropy="auto" if config.target_entropy is None else config.target_entropy,
         loss_function="l2",
         critic_ridge=config.critic_ridge,
+        value_max=_value_max(config, system),
     )
     loss.make_value_estimator(gamma=system.gamma)
     scaling = None
     if config.reward_scale != 1.0:
         scaling = RewardScaling(loc=0.0, scale=config.reward_scale)
     return {"actor": actor, "critic": qvalue, "loss": loss, "reward_transform": scaling}
+
+
+def _value_max(config: SACConfig, system) -> float | None:
+    """``c * reward_max / (1 - gamma)`` with ``config.value_cap``, the largest discounted
+    return of the (scaled) training rewards; ``None`` without the option."""
+    if not config.value_cap:
+        return None
+    if system.reward_max is None:
+        raise ValueError(
+            f"value_cap=True needs a bound on the rewards, but system {system.name!r} has "
+            "reward_max=None; give ControlSystem(reward_max=...) or leave value_cap False."
+        )
+    return config.reward_scale * system.reward_max / (1.0 - system.gamma)
 
 
 class SACTrainer(RoundsTrainer):
