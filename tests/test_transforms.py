@@ -273,15 +273,39 @@ def test_randomized_eigensolver_matches_exact():
     x = torch.rand(1500, 3, generator=gen, dtype=torch.float64) * 4 - 2
     gram = gaussian_kernel(x, x, 1.0)
     vals, vecs = top_eigenpairs(gram, 100, method="exact")
+    # the residual test: every Ritz residual within 1 % of lambda_k, so each Ritz value
+    # within that of an eigenvalue; here lambda_100 / lambda_1 ~ 1e-3
     r_vals, r_vecs = top_eigenpairs(gram, 100, method="randomized", generator=gen)
-    torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-7, atol=0)
-    assert (
-        (r_vals - vals).abs() / vals
-    ).max() < 1e-3  # the tail, where lambda_100 / lambda_1 ~ 1e-3
+    residual = (gram @ r_vecs - r_vecs * r_vals).norm(dim=0)
+    assert residual.max() <= 0.01 * r_vals[-1]
+    assert ((r_vals - vals).abs() / vals).max() < 1e-3
+    torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-6, atol=0)
     # both give Nystrom approximations of the same quality
     exact_err = (gram - (vecs * vals) @ vecs.T).norm()
     rand_err = (gram - (r_vecs * r_vals) @ r_vecs.T).norm()
     assert rand_err < 1.001 * exact_err
+    # a fixed number of passes, unchecked: two passes resolve the leading half to 1e-7
+    f_vals, _ = top_eigenpairs(gram, 100, method="randomized", power_iterations=2, generator=gen)
+    torch.testing.assert_close(f_vals[:50], vals[:50], rtol=1e-7, atol=0)
+
+
+def test_a_slowly_decaying_spectrum_falls_back_to_the_exact_solver():
+    # eigenvalues 1 / (1 + i / 50) (lambda_200 = lambda_1 / 5, as slow as on a 7-D landmark
+    # box): subspace iteration gains little per pass, so the residual test fails; "auto" then
+    # solves exactly, "randomized" warns
+    n, k = 2100, 200
+    spectrum = 1.0 / (1.0 + torch.arange(n, dtype=torch.float64) / 50.0)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
+    matrix = torch.diag(spectrum[perm])
+    vals, vecs = top_eigenpairs(matrix, k, method="auto")
+    torch.testing.assert_close(vals, spectrum[:k])
+    torch.testing.assert_close((matrix @ vecs - vecs * vals).norm(dim=0).max().item(), 0.0)
+    with pytest.warns(UserWarning, match=r"did not converge in \d of 4 passes"):
+        top_eigenpairs(matrix, k, method="randomized")
+    with pytest.raises(ValueError, match="power_iterations"):
+        top_eigenpairs(matrix, k, method="randomized", power_iterations=-1)
+    with pytest.raises(ValueError, match="tol"):
+        top_eigenpairs(matrix, k, tol=0.0)
 
 
 def test_tiny_eigenvalues_are_floored_with_a_warning():

@@ -18,10 +18,11 @@ Every feature class and every test calls these functions; nothing else re-derive
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 
-from sdec_trl.checks import check_positive, check_positive_sequence, check_real
+from sdec_trl.checks import check_int, check_positive, check_positive_sequence, check_real
 
 Tensor = torch.Tensor
 
@@ -186,35 +187,72 @@ def top_eigenpairs(
     *,
     method: str = "auto",
     oversample: int | None = None,
-    power_iterations: int = 2,
+    power_iterations: int | None = None,
+    tol: float = 0.01,
+    floor: float = 0.0,
+    max_power_iterations: int = 4,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The ``k`` largest eigenpairs of a symmetric PSD matrix, in decreasing order.
 
     ``"exact"`` is ``torch.linalg.eigh`` (``O(n^3)``: about 1.5 s at ``n = 2048`` on two cores,
     minutes at ``n = 8192``). ``"randomized"`` is a randomized subspace iteration (Halko,
-    Martinsson and Tropp 2011, Alg. 4.4 + 5.3): ``O(n^2 (k + p))`` per pass, seconds at
-    ``n = 8192`` for a few hundred eigenpairs; the leading eigenpairs of a Gaussian Gram matrix
-    (fast spectral decay) come out to near machine precision. ``"auto"`` picks ``"exact"`` for
-    ``n <= 2048`` or when ``k + p`` exceeds ``n / 2``, and ``"randomized"`` otherwise.
+    Martinsson and Tropp 2011, Alg. 4.4 + 5.3): ``O(n^2 (k + p))`` per pass. With
+    ``power_iterations=None`` (the default) it stops as soon as the Ritz pairs are accurate
+    against the truncation they serve: after each pass the residuals ``|A u_i - lambda_i u_i|``
+    of the ``k`` Ritz pairs are computed (from the product the next pass needs anyway) and the
+    iteration ends when the largest is at most ``tol * lambda_k``, ``tol`` of the smallest kept
+    eigenvalue (``lambda_{k+1} <= lambda_k`` is the spectral error of the rank-``k``
+    truncation itself, so the solver adds a ``tol`` fraction of it, and every Ritz value lies
+    within ``tol * lambda_k`` of an eigenvalue; a caller that clamps the
+    eigenvalues below ``floor * lambda_1`` gives ``floor``, and ``lambda_k`` counts as at least
+    that much). A Gaussian Gram matrix on
+    a low-dimensional box (fast spectral decay) converges in one or two products; a slowly
+    decaying spectrum (a 7-D box) does not within ``max_power_iterations`` passes (the iteration
+    also stops early when the residuals' observed contraction per pass cannot reach the bound
+    in the passes left), and then ``"auto"`` falls back to the exact solver while ``"randomized"`` returns what it has with a
+    warning. An integer ``power_iterations`` runs that many passes, unchecked. ``"auto"`` picks
+    ``"exact"`` for ``n <= 2048`` or when ``k + p`` exceeds ``n / 2``, else the checked
+    ``"randomized"``.
 
     Args:
         matrix: ``[n, n]`` symmetric positive semi-definite (float64 recommended).
         k: number of eigenpairs, ``1 <= k <= n``.
         method: ``"auto"``, ``"exact"`` or ``"randomized"``.
         oversample: extra columns of the randomized sketch (default ``max(32, k // 2)``).
-        power_iterations: passes of subspace iteration (randomized only).
+        power_iterations: fixed number of subspace-iteration passes, or ``None`` for the
+            residual test (randomized only).
+        tol: the residual test's bound, relative to ``lambda_k`` (randomized only).
+        floor: ``lambda_k`` counts as at least ``floor * lambda_1`` in the residual test
+            (randomized only); 0 by default.
+        max_power_iterations: passes the residual test may take (randomized only).
         generator: the random generator of the sketch (randomized only).
 
     Returns:
         ``(eigenvalues [k], eigenvectors [n, k])``.
+
+    Examples:
+        >>> import torch
+        >>> from sdec_trl.transforms.kernels import gaussian_kernel, top_eigenpairs
+        >>> x = torch.rand(3000, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        >>> gram = gaussian_kernel(x, x, 1.0)
+        >>> vals, vecs = top_eigenpairs(gram, 20, method="randomized")
+        >>> exact = torch.linalg.eigvalsh(gram).flip(0)[:20]
+        >>> bool(((vals - exact).abs() <= 1e-6 * exact[0]).all())
+        True
     """
     n = matrix.shape[-1]
     if matrix.dim() != 2 or matrix.shape[0] != n:
         raise ValueError(f"matrix must be square, got shape {tuple(matrix.shape)}.")
     if not 1 <= k <= n:
         raise ValueError(f"k must lie in [1, {n}], got {k}.")
+    if power_iterations is not None:
+        check_int("power_iterations", power_iterations, 0)
+    check_real("tol", tol, low=0.0, low_open=True)
+    check_real("floor", floor, low=0.0, high=1.0, high_open=True)
+    check_int("max_power_iterations", max_power_iterations, 0)
     p = max(32, k // 2) if oversample is None else int(oversample)
+    fallback = method == "auto"
     if method == "auto":
         method = "exact" if (n <= 2048 or 2 * (k + p) > n) else "randomized"
     if method == "exact":
@@ -225,10 +263,35 @@ def top_eigenpairs(
     width = min(n, k + p)
     sketch = torch.randn(n, width, generator=generator, dtype=matrix.dtype, device=matrix.device)
     basis = torch.linalg.qr(matrix @ sketch).Q
-    for _ in range(power_iterations):
-        basis = torch.linalg.qr(matrix @ basis).Q
-    small = basis.transpose(-1, -2) @ (matrix @ basis)
-    small = 0.5 * (small + small.transpose(-1, -2))
-    vals, vecs = torch.linalg.eigh(small)
-    vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
-    return vals, basis @ vecs
+    passes = max_power_iterations if power_iterations is None else power_iterations
+    previous = math.inf
+    for done in range(passes + 1):
+        image = matrix @ basis  # A Q: the Rayleigh-Ritz step's and the next pass's product
+        if power_iterations is None or done == passes:
+            small = basis.transpose(-1, -2) @ image
+            vals, vecs = torch.linalg.eigh(0.5 * (small + small.transpose(-1, -2)))
+            vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+            if power_iterations is not None:
+                return vals, basis @ vecs
+            ritz = basis @ vecs
+            scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
+            ratio = float((image @ vecs - ritz * vals).norm(dim=0).max() / scale)
+            if ratio <= tol:
+                return vals, ritz
+            rate = ratio / previous
+            if rate >= 1.0 or ratio * rate ** (passes - done) > tol:
+                break  # the observed contraction cannot reach tol in the passes left
+            previous = ratio
+        if done < passes:
+            basis = torch.linalg.qr(image).Q
+    if fallback:
+        vals, vecs = torch.linalg.eigh(matrix)
+        return vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+    warnings.warn(
+        f"top_eigenpairs: the randomized solver did not converge in {done} of {passes} passes "
+        f"(largest Ritz residual {ratio:.3g} * lambda_k, tol {tol:g}): the spectrum decays slowly; use "
+        "method='exact' (or 'auto'), more power_iterations or a larger oversample.",
+        UserWarning,
+        stacklevel=2,
+    )
+    return vals, ritz

@@ -34,7 +34,8 @@ class NystromFeatures(SpectralFeatures):
     landmarks when ``m = n``).
 
     Numerics: the Gram matrix and its eigendecomposition are float64 (``eigensolver`` picks an
-    exact or a randomized solver, see :func:`~sdec_trl.transforms.kernels.top_eigenpairs`);
+    exact or a randomized solver whose Ritz residuals are checked against ``lambda_m``, see
+    :func:`~sdec_trl.transforms.kernels.top_eigenpairs`);
     eigenvalues below ``eigenvalue_floor * lambda_1`` are floored (with a warning: those
     features are numerically degenerate, the paper's Assumption 3); the scale
     ``g_alpha / alpha^d`` is computed in log space and raises ``OverflowError`` rather than inf.
@@ -124,7 +125,9 @@ class NystromFeatures(SpectralFeatures):
         self.num_landmarks = n
         self.landmark_distribution = "given" if landmarks is not None else landmark_distribution
         gram = self.gram(x, x)
-        eigvals, eigvecs = top_eigenpairs(gram, num_features, method=eigensolver, generator=gen)
+        eigvals, eigvecs = top_eigenpairs(
+            gram, num_features, method=eigensolver, floor=eigenvalue_floor, generator=gen
+        )
         floor = eigenvalue_floor * float(eigvals[0])
         self.num_floored = int((eigvals < floor).sum())
         if self.num_floored:
