@@ -35,14 +35,22 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # critic's over-estimation drops from +120 to +2 at the start states and the 20k-step
         # return from -297 to -19 .. -43 (2 seeds); independent heads stop the upward drift
         # of Q that remains (30k steps, seed 0: sigma 0 -741 -> -13.1, sigma 1 -22.5 -> -20.3);
-        # the paper's -0.79 / -3.88 are not reached yet
+        # the paper's -0.79 / -3.88 are not reached yet; the value cap (targets clipped at 0,
+        # the bound of a cost) stops the slides that remained: on validation starts at 30k
+        # steps -181.7 -> -15.5 and -12.9 -> -8.6 (sigma 0, seeds 1, 2), -16.2 -> -13.1
+        # (sigma 1), Nystrom -15.2 -> -14.5, and no collapse to 60k (finding 14)
         "pendubot": {
             "rff": {
                 "terminate": True,
                 "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0),
                 "independent_heads": True,
+                "value_cap": True,
             },
-            "nystrom": {"terminate": True, "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0)},
+            "nystrom": {
+                "terminate": True,
+                "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0),
+                "value_cap": True,
+            },
         },
         # random features: the authors' settings (4096 features, batch 1024, 5000 warm-up
         # steps, reward x10, termination): -2.56 at 60k steps (one seed) where no cheaper
