@@ -6,7 +6,9 @@ passes of subspace iteration, unchecked: ``power_iterations=2``) and the default
 until the Ritz residuals are within ``tol * lambda_k``, falling back to ``eigh`` where the
 spectrum decays too slowly), and prints for each the largest Ritz residual over ``lambda_k``
 and, with ``--exact``, the largest eigenvalue error against ``torch.linalg.eigh`` (slow at
-``n = 8192``: minutes). The last column is the whole ``NystromFeatures(...)`` build with its
+``n = 8192``: minutes) and what each solver changes in the Nystrom kernel
+``k^(z, z') = k(z, X) U L^-1 U^T k(X, z')`` against the exact eigenpairs' on 1,000 x 1,000
+points drawn in the box, beside the exact truncation's own error ``|k - k^|``. The last column is the whole ``NystromFeatures(...)`` build with its
 defaults (landmarks, Gram matrix, eigenpairs, projection), the figure issue 15 item 3 sets.
 
     python benchmarks/nystrom_build.py [--threads 2] [--repeats 3] [--exact]
@@ -53,10 +55,10 @@ def main() -> None:
             x = feats.landmarks.double()
             gram = feats.gram(x, x)
             solvers = {
-                "fixed": lambda g: top_eigenpairs(
+                "fixed": lambda g, m=m: top_eigenpairs(
                     g, m, method="randomized", power_iterations=2, generator=g_seed()
                 ),
-                "checked": lambda g: top_eigenpairs(
+                "checked": lambda g, m=m: top_eigenpairs(
                     g, m, floor=1e-7, generator=g_seed()
                 ),
             }  # fmt: skip
@@ -70,21 +72,50 @@ def main() -> None:
                 t0 = time.perf_counter()
                 NystromFeatures(system, m, num_landmarks=n, seed=0)
                 builds.append(time.perf_counter() - t0)
-            exact = torch.linalg.eigvalsh(gram).flip(0)[:m] if args.exact else None
+            exact = None
+            if args.exact:
+                exact_pairs = top_eigenpairs(gram, m, method="exact")
+                exact = exact_pairs[0]
+                kernel = _kernel_changes(feats, system, x, exact_pairs, out)
         cells = []
         for key in solvers:
             vals, vecs = out[key]
             err = (
                 f"{float(((vals - exact).abs() / exact[0]).max()):8.1e}" if exact is not None else f"{'':>8s}"
             )  # fmt: skip
-            cells.append((torch.tensor(times[key]).median().item(), _residual(gram, vals, vecs), err))
+            cells.append(
+                (torch.tensor(times[key]).median().item(), _residual(gram, vals, vecs), err)
+            )
         (tf, rf, ef), (tc, rc, ec) = cells
         build = torch.tensor(builds).median().item()
         print(
             f"{name:12s} {n:5d} {m:5d}  {tf:12.2f} {rf:8.1e} {ef}  {tc:11.2f} {rc:8.1e} {ec}"
             f"  {tf / tc:5.2f}x  {build:9.2f}"
         )
+        if args.exact:
+            print(f"{'':12s} kernel: exact truncation's error {kernel['truncation']:.1e}; change "
+                  f"against the exact eigenpairs' kernel: 2 passes {kernel['fixed']:.1e}, "
+                  f"checked {kernel['checked']:.1e}")  # fmt: skip
     print("(err: max_i |l_i - l_i(eigh)| / l_1; the checked solver's tol is 0.01, floor 1e-7)")
+
+
+def _kernel_changes(feats, system, x, exact_pairs, solved) -> dict:
+    """Largest change of the Nystrom kernel on 1,000 x 1,000 box points against the exact
+    eigenpairs' kernel, per solver, and the exact truncation's own largest error."""
+    gen = torch.Generator().manual_seed(2)
+    low, high = system.observation_low.double(), system.observation_high.double()
+    z = low + (high - low) * torch.rand(2000, low.numel(), generator=gen, dtype=torch.float64)
+    k_zx, k_zz = feats.gram(z, x), feats.gram(z[:1000], z[1000:])
+
+    def kernel(pairs):
+        vals, vecs = pairs
+        psi = k_zx @ (vecs / vals.clamp_min(1e-7 * vals[0]).sqrt())
+        return psi[:1000] @ psi[1000:].T
+
+    reference = kernel(exact_pairs)
+    out = {key: float((kernel(pairs) - reference).abs().max()) for key, pairs in solved.items()}
+    out["truncation"] = float((k_zz - reference).abs().max())
+    return out
 
 
 def g_seed() -> torch.Generator:
