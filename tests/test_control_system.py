@@ -191,7 +191,7 @@ def test_reward_max_bounds_the_probe_rewards_and_the_failure_reward():
         build(reward_max=-1.0)
     with pytest.raises(ValueError, match="reward_max"):
         build(reward_max=math.inf)
-    with pytest.raises(ValueError, match="termination_reward .* exceeds reward_max"):
+    with pytest.raises(ValueError, match=r"termination_reward .* exceeds reward_max"):
         build(
             reward_max=0.0,
             termination=lambda s: s[..., 0].abs() > 10,

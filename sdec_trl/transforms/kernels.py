@@ -181,6 +181,11 @@ def sample_p_alpha(
     return torch.randn(n, d, generator=generator, dtype=dtype) * (bandwidth / alpha)
 
 
+def _exact_eigenpairs(matrix: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    vals, vecs = torch.linalg.eigh(matrix)
+    return vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+
+
 def top_eigenpairs(
     matrix: Tensor,
     k: int,
@@ -200,20 +205,19 @@ def top_eigenpairs(
     Martinsson and Tropp 2011, Alg. 4.4 + 5.3): ``O(n^2 (k + p))`` per pass. With
     ``power_iterations=None`` (the default) it stops as soon as the Ritz pairs are accurate
     against the truncation they serve: after each pass the residuals ``|A u_i - lambda_i u_i|``
-    of the ``k`` Ritz pairs are computed (from the product the next pass needs anyway) and the
-    iteration ends when the largest is at most ``tol * lambda_k``, ``tol`` of the smallest kept
-    eigenvalue (``lambda_{k+1} <= lambda_k`` is the spectral error of the rank-``k``
-    truncation itself, so the solver adds a ``tol`` fraction of it, and every Ritz value lies
-    within ``tol * lambda_k`` of an eigenvalue; a caller that clamps the
-    eigenvalues below ``floor * lambda_1`` gives ``floor``, and ``lambda_k`` counts as at least
-    that much). A Gaussian Gram matrix on
-    a low-dimensional box (fast spectral decay) converges in one or two products; a slowly
-    decaying spectrum (a 7-D box) does not within ``max_power_iterations`` passes (the iteration
-    also stops early when the residuals' observed contraction per pass cannot reach the bound
-    in the passes left), and then ``"auto"`` falls back to the exact solver while ``"randomized"`` returns what it has with a
-    warning. An integer ``power_iterations`` runs that many passes, unchecked. ``"auto"`` picks
-    ``"exact"`` for ``n <= 2048`` or when ``k + p`` exceeds ``n / 2``, else the checked
-    ``"randomized"``.
+    of the ``k`` Ritz pairs are computed (from the product the next pass needs anyway), and
+    the iteration ends when the largest is at most ``tol * lambda_k``. ``lambda_{k+1} <=
+    lambda_k`` is the spectral error of the rank-``k`` truncation itself, so the solver adds a
+    ``tol`` fraction of it, and every Ritz value lies within ``tol * lambda_k`` of an
+    eigenvalue; a caller that clamps the eigenvalues below ``floor * lambda_1`` gives
+    ``floor``, and ``lambda_k`` counts as at least that much. A Gaussian Gram matrix on a
+    low-dimensional box (fast spectral decay) converges in one or two passes; a slowly
+    decaying spectrum (a 7-D box) does not within ``max_power_iterations`` (the iteration also
+    stops early when the residuals' contraction per pass cannot reach the bound in the passes
+    left), and then ``"auto"`` falls back to the exact solver while ``"randomized"`` returns
+    what it has, with a warning. An integer ``power_iterations`` runs that many passes,
+    unchecked. ``"auto"`` picks ``"exact"`` for ``n <= 2048`` or when ``k + p`` exceeds
+    ``n / 2``, else the checked ``"randomized"``.
 
     Args:
         matrix: ``[n, n]`` symmetric positive semi-definite (float64 recommended).
@@ -256,8 +260,7 @@ def top_eigenpairs(
     if method == "auto":
         method = "exact" if (n <= 2048 or 2 * (k + p) > n) else "randomized"
     if method == "exact":
-        vals, vecs = torch.linalg.eigh(matrix)
-        return vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+        return _exact_eigenpairs(matrix, k)
     if method != "randomized":
         raise ValueError(f"method must be 'auto', 'exact' or 'randomized', got {method!r}.")
     width = min(n, k + p)
@@ -285,12 +288,11 @@ def top_eigenpairs(
         if done < passes:
             basis = torch.linalg.qr(image).Q
     if fallback:
-        vals, vecs = torch.linalg.eigh(matrix)
-        return vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+        return _exact_eigenpairs(matrix, k)
     warnings.warn(
         f"top_eigenpairs: the randomized solver did not converge in {done} of {passes} passes "
-        f"(largest Ritz residual {ratio:.3g} * lambda_k, tol {tol:g}): the spectrum decays slowly; use "
-        "method='exact' (or 'auto'), more power_iterations or a larger oversample.",
+        f"(largest Ritz residual {ratio:.3g} * lambda_k, tol {tol:g}): the spectrum decays "
+        "slowly; use method='exact' (or 'auto'), more power_iterations or a larger oversample.",
         UserWarning,
         stacklevel=2,
     )
