@@ -445,6 +445,13 @@ def test_value_cap_of_the_config_is_the_scaled_reward_bound_over_one_minus_gamma
     shifted.reward_max = 0.5
     loss = make_sac_components(config, shifted)["loss"]
     assert loss.value_max == pytest.approx(3.0 * 0.5 / (1 - ENV.system.gamma))
+    # a negative bound: an endless episode earns reward_max / (1 - gamma), one that can end
+    # after a step earns reward_max, the larger
+    shifted.reward_max = -0.5
+    loss = make_sac_components(config, shifted)["loss"]
+    assert loss.value_max == pytest.approx(3.0 * -0.5 / (1 - ENV.system.gamma))
+    shifted._termination = lambda s: s[..., 0] > 10
+    assert make_sac_components(config, shifted)["loss"].value_max == pytest.approx(3.0 * -0.5)
     shifted.reward_max = None
     with pytest.raises(ValueError, match="value_cap=True needs a bound on the rewards"):
         make_sac_components(config, shifted)

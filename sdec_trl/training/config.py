@@ -230,7 +230,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         critic_ridge: ridge ``lambda`` on the spectral critic's head weights, added to the
             critic loss (:class:`~sdec_trl.losses.SpectralSACLoss`); 0 = none. Not for the MLP.
         value_cap: clip the target critic's next-state value at the largest discounted return
-            the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (0 for the built-in
+            the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (``reward_scale *
+            reward_max`` for a negative bound where episodes can end; 0 for the built-in
             systems, whose rewards are costs), so an over-estimating critic cannot raise its own
             targets above what any policy can earn. Needs the system's ``reward_max``.
         critic_hidden: hidden widths of the MLP critic (``features = "mlp"``).

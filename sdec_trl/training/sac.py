@@ -75,8 +75,10 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
 
 
 def _value_max(config: SACConfig, system) -> float | None:
-    """``c * reward_max / (1 - gamma)`` with ``config.value_cap``, the largest discounted
-    return of the (scaled) training rewards; ``None`` without the option."""
+    """With ``config.value_cap``, the largest discounted return of the (scaled) training
+    rewards from any state: ``c * reward_max / (1 - gamma)``, or, for a negative bound on a
+    system whose episodes can end, ``c * reward_max`` (an episode ending after one step earns
+    more than an endless one); ``None`` without the option."""
     if not config.value_cap:
         return None
     if system.reward_max is None:
@@ -84,6 +86,8 @@ def _value_max(config: SACConfig, system) -> float | None:
             f"value_cap=True needs a bound on the rewards, but system {system.name!r} has "
             "reward_max=None; give ControlSystem(reward_max=...) or leave value_cap False."
         )
+    if system.reward_max < 0 and system.has_termination:
+        return config.reward_scale * system.reward_max
     return config.reward_scale * system.reward_max / (1.0 - system.gamma)
 
 
