@@ -92,8 +92,9 @@ class ControlSystem:
             ``r(s, a)`` for that step. ``None`` keeps ``r(s, a)``.
         reward_max (float, optional): an upper bound on every reward, ``r(s, a) <= reward_max``
             for all states and actions (and ``termination_reward <= reward_max``), e.g. 0 for
-            a cost. Then no discounted return exceeds ``reward_max / (1 - gamma)``, a bound a
-            learner may use (the SAC option ``value_cap``). ``None``: no bound is known.
+            a cost. Then no discounted return exceeds ``reward_max / (1 - gamma)`` (or
+            ``reward_max`` itself, if negative, where episodes can end), a bound a learner may
+            use (the SAC option ``value_cap``). ``None``: no bound is known.
         observation_low (sequence of float, optional): lower corner of a box holding the
             observations of interest (e.g. the default distribution of Nystrom landmarks).
         observation_high (sequence of float, optional): its upper corner.
