@@ -76,6 +76,11 @@ class GridDynamicProgramming(nn.Module):
     #: called as ``policy(state, episode_step)``
     takes_step = True
 
+    @staticmethod
+    def solves(system: ControlSystem) -> bool:
+        """Whether the grid solves ``system``: a 2-D state and a 1-D action."""
+        return system.state_dim == 2 and system.action_dim == 1
+
     def __init__(
         self,
         system: ControlSystem,
@@ -93,7 +98,7 @@ class GridDynamicProgramming(nn.Module):
         super().__init__()
         if not isinstance(system, ControlSystem):
             raise ValueError(f"system must be a ControlSystem, got {type(system).__name__}.")
-        if system.state_dim != 2 or system.action_dim != 1:
+        if not self.solves(system):
             raise ValueError(
                 "the grid dynamic programming solves systems with a 2-D state and a 1-D action; "
                 f"{system.name!r} has state_dim={system.state_dim}, "

@@ -282,10 +282,10 @@ _PAPER_STEPS = {"pendulum": 80_000}
 
 def _applicable(method: str, system: str) -> bool:
     if method == "dp":
+        from sdec_trl.baselines import GridDynamicProgramming
         from sdec_trl.systems import make_system
 
-        s = make_system(system)
-        return s.state_dim == 2 and s.action_dim == 1
+        return GridDynamicProgramming.solves(make_system(system))
     return True
 
 
