@@ -18,7 +18,7 @@ import time
 import torch
 
 from sdec_trl import make_system
-from sdec_trl.baselines import CONTROLLERS, DEFAULT_OPTIONS, make_controller
+from sdec_trl.baselines import CONTROLLERS, DEFAULT_OPTIONS, controller_applies, make_controller
 from sdec_trl.evaluation import EVAL_EPISODES, evaluate_policy
 
 SYSTEMS = ["pendulum", "pendubot", "cartpole", "quadrotor2d"]
@@ -68,11 +68,10 @@ def main() -> None:
         for sigma in args.sigmas:
             system = make_system(name, sigma)
             for ctrl in args.controllers:
-                try:
-                    policy = make_controller(ctrl, system)
-                except ValueError as err:  # e.g. the grid DP on a state of more than 2-D
-                    print(f"{name:12s} {sigma:5.1f} {ctrl:10s} not applicable: {err}", flush=True)
+                if not controller_applies(ctrl, system):  # the grid DP beyond 2-D states
+                    print(f"{name:12s} {sigma:5.1f} {ctrl:10s} not applicable", flush=True)
                     continue
+                policy = make_controller(ctrl, system)
                 result = evaluate_policy(policy, system, num_episodes=args.episodes)
                 paper_key = "ilqr" if ctrl == "ilqr" else ("energy" if ctrl == "energy" else None)
                 paper = PAPER.get((name, sigma), {}).get(paper_key, "") if paper_key else ""

@@ -34,7 +34,12 @@ The defaults per built-in system (:data:`DEFAULT_OPTIONS`) are chosen so that an
 
 from __future__ import annotations
 
-from sdec_trl.baselines.controllers import CONTROLLERS, DEFAULT_OPTIONS, make_controller
+from sdec_trl.baselines.controllers import (
+    CONTROLLERS,
+    DEFAULT_OPTIONS,
+    controller_applies,
+    make_controller,
+)
 from sdec_trl.baselines.dp import GridDynamicProgramming
 from sdec_trl.baselines.energy import (
     CartPoleEnergyControl,
@@ -73,6 +78,7 @@ __all__ = [
     "QuadraticCost",
     "QuadrotorHoverControl",
     "RecedingHorizonILQR",
+    "controller_applies",
     "fit_quadratic_cost",
     "linear_quadratic_model",
     "make_controller",

@@ -28,7 +28,7 @@ from sdec_trl.baselines.sampling_mpc import CrossEntropyMPC
 from sdec_trl.checks import check_int
 from sdec_trl.systems import ControlSystem
 
-__all__ = ["CONTROLLERS", "DEFAULT_OPTIONS", "make_controller"]
+__all__ = ["CONTROLLERS", "DEFAULT_OPTIONS", "controller_applies", "make_controller"]
 
 _UNSET = object()
 
@@ -286,6 +286,14 @@ CONTROLLERS: dict[str, Callable[..., TensorDictModule]] = {
     "cem-mpc": _make_cem_mpc,
     "dp": _make_dp,
 }
+
+
+def controller_applies(name: str, system: ControlSystem) -> bool:
+    """Whether the controller ``name`` can be built for ``system`` at all (the grid DP needs a
+    2-D state and a 1-D action; every other controller applies to every system)."""
+    if name == "dp":
+        return GridDynamicProgramming.solves(system)
+    return True
 
 
 def make_controller(name: str, system: ControlSystem, **options) -> TensorDictModule:

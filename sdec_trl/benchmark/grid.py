@@ -14,6 +14,7 @@ grid of a scale is the union of its *studies*, with trials shared between studie
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -280,12 +281,13 @@ _PAPER_FEATURES = {"pendulum": 512, "pendubot": 4096, "quadrotor2d": 4096, "cart
 _PAPER_STEPS = {"pendulum": 80_000}
 
 
+@functools.cache
 def _applicable(method: str, system: str) -> bool:
-    if method == "dp":
-        from sdec_trl.baselines import GridDynamicProgramming
+    if method in CONTROLLER_METHODS:
+        from sdec_trl.baselines import controller_applies
         from sdec_trl.systems import make_system
 
-        return GridDynamicProgramming.solves(make_system(system))
+        return controller_applies(method, make_system(system))
     return True
 
 
