@@ -10,7 +10,13 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from sdec_trl import make_env
 from sdec_trl.losses import SpectralSACLoss
-from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor, tanh_normal_rsample
+from sdec_trl.modules import (
+    MLPCritic,
+    SpectralCritic,
+    TanhNormalPolicy,
+    make_actor,
+    tanh_normal_rsample,
+)
 from sdec_trl.transforms import NystromFeatures, RandomFourierFeatures
 
 ENV = make_env("pendulum", num_envs=4, sigma=1.0, seed=0)
@@ -161,6 +167,69 @@ def test_heads_are_initialised_differently():
     loss = spectral_loss()
     w = loss.qvalue_network_params["module", "head", "weight"]
     assert not torch.allclose(w[0], w[1])
+
+
+@pytest.mark.parametrize("system_name", ["pendulum", "quadrotor2d"])
+def test_tanh_normal_policy_writes_exactly_what_the_actor_writes(system_name):
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env = make_env(system_name, num_envs=64, sigma=1.0, seed=0)
+    torch.manual_seed(0)
+    actor = make_actor(env.system, hidden=(16, 16))
+    with torch.no_grad():  # large means: many actions saturate, where TorchRL clamps tanh
+        actor.module[0].module[0][-1].weight.mul_(300.0)
+    policy = TanhNormalPolicy(actor)
+    td = env.reset()
+    saturated = 0
+    for kind in (None, ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+        with set_exploration_type(kind):
+            torch.manual_seed(3)
+            ref = actor(td.clone())
+            torch.manual_seed(3)
+            out = policy(td.clone())
+        for key in ("loc", "scale", "action"):
+            assert torch.equal(out[key], ref[key]), (kind, key)
+        low, high = env.system.action_low, env.system.action_high
+        assert bool(((out["action"] > low) & (out["action"] < high)).all())  # clamped inside
+        saturated += int((ref["loc"].abs() > 7.5).sum())
+    assert saturated > 0  # the clamp was exercised
+    # the policy runs the actor's own parameters: a change of the actor reaches it
+    with torch.no_grad():
+        actor.module[0].module[0][-1].bias.add_(0.5)
+        ref = actor(td.clone())
+    assert torch.equal(policy(td.clone())["action"], ref["action"])
+    with set_exploration_type(ExplorationType.MODE), pytest.raises(RuntimeError, match="MODE"):
+        policy(td.clone())
+
+
+def test_a_collector_with_the_tanh_normal_policy_collects_what_the_actor_collects():
+    from torchrl.collectors import Collector
+
+    def collect(make_policy):
+        env = make_env("pendulum", num_envs=8, sigma=1.0, seed=5)
+        torch.manual_seed(0)
+        actor = make_actor(env.system, hidden=(16, 16))
+        collector = Collector(
+            env, make_policy(actor), frames_per_batch=400, total_frames=-1,
+            init_random_frames=400, device="cpu", auto_register_policy_transforms=False,
+        )  # fmt: skip
+        torch.manual_seed(1)
+        batches = iter(collector)
+        data = [next(batches) for _ in range(2)]
+        collector.shutdown()
+        return data
+
+    ref, out = collect(lambda actor: actor), collect(TanhNormalPolicy)
+    for a, b in zip(ref, out):
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in a.keys(True, True):
+            assert torch.equal(a[key], b[key]), key
+
+
+def test_tanh_normal_policy_refuses_other_actors():
+    net = TensorDictModule(torch.nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])
+    with pytest.raises(ValueError, match="ProbabilisticActor"):
+        TanhNormalPolicy(net)
 
 
 def test_tanh_normal_rsample_matches_torchrl_tanhnormal():

@@ -1,7 +1,13 @@
 """Networks: the spectral critic, the MLP baseline critic, the SAC actor, the log-linear policy,
 the deep Koopman model of the DKUC baseline."""
 
-from sdec_trl.modules.actor import BoundedLogStd, make_actor, tanh_normal_parts, tanh_normal_rsample
+from sdec_trl.modules.actor import (
+    BoundedLogStd,
+    TanhNormalPolicy,
+    make_actor,
+    tanh_normal_parts,
+    tanh_normal_rsample,
+)
 from sdec_trl.modules.critic import SpectralCritic
 from sdec_trl.modules.koopman import KoopmanModel
 from sdec_trl.modules.loglinear import (
@@ -19,6 +25,7 @@ __all__ = [
     "LogLinearPolicy",
     "MLPCritic",
     "SpectralCritic",
+    "TanhNormalPolicy",
     "action_grid",
     "make_actor",
     "make_loglinear_actor",

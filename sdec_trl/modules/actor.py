@@ -6,14 +6,22 @@ import math
 from collections.abc import Sequence
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModule, TensorDictModuleBase
+from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 
 from sdec_trl.systems import ControlSystem
 
-__all__ = ["BoundedLogStd", "make_actor", "tanh_normal_parts", "tanh_normal_rsample"]
+__all__ = [
+    "BoundedLogStd",
+    "TanhNormalPolicy",
+    "make_actor",
+    "tanh_normal_parts",
+    "tanh_normal_rsample",
+]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
 
@@ -149,3 +157,83 @@ def tanh_normal_parts(actor: ProbabilisticActor) -> tuple[nn.Module, torch.Tenso
     low = torch.as_tensor(kwargs.get("low", -1.0), dtype=torch.float32)
     high = torch.as_tensor(kwargs.get("high", 1.0), dtype=torch.float32)
     return net, low, high
+
+
+class TanhNormalPolicy(TensorDictModuleBase):
+    """The action rule of a tanh-Gaussian actor, without a distribution object per call.
+
+    A :func:`make_actor` ``ProbabilisticActor`` builds a ``TanhNormal`` (a transformed torch
+    distribution with its checks and transforms) on every call, and its ``TensorDictModule``
+    layers wrap each output in ``TensorDict.from_any``: on the 8 small environments of a
+    collection round that is most of the policy's time (benchmarks/RESULTS.md, "Collection").
+    This module reads the observation, runs the actor's own network (the same parameters, so
+    every update of the actor reaches it) and writes the action that the actor would write
+    under the current exploration type, with the same random draws:
+
+    - ``ExplorationType.RANDOM``: ``a = mid + half * tanh(loc + eps * scale)``, with
+      ``eps ~ N(0, I)`` drawn as ``Normal.rsample`` draws it;
+    - ``ExplorationType.DETERMINISTIC`` or none set (the actor's default):
+      ``a = mid + half * tanh(loc)``;
+
+    with ``mid, half`` the centre and half-width of the action box and ``tanh`` clamped to
+    ``1 - 1e-6`` in absolute value, as TorchRL's ``TanhNormal`` does (``safe_tanh``). ``MODE``
+    and ``MEAN`` have no closed form for a tanh-Gaussian, and are refused as TorchRL refuses
+    them. Like the actor it writes ``loc`` and ``scale`` beside the action, and no
+    log-probability (the SAC loss draws its own actions).
+
+    Args:
+        actor (ProbabilisticActor): a ``(loc, scale) -> TanhNormal`` actor (:func:`make_actor`).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from sdec_trl import make_env
+        >>> from sdec_trl.modules import TanhNormalPolicy, make_actor
+        >>> env = make_env("pendulum", num_envs=4, seed=0)
+        >>> actor = make_actor(env.system)
+        >>> policy = TanhNormalPolicy(actor)
+        >>> td = env.reset()
+        >>> with set_exploration_type(ExplorationType.RANDOM):
+        ...     _ = torch.manual_seed(0); a = policy(td.clone())["action"]
+        ...     _ = torch.manual_seed(0); b = actor(td.clone())["action"]
+        >>> torch.equal(a, b)
+        True
+    """
+
+    def __init__(self, actor) -> None:
+        super().__init__()
+        net, low, high = tanh_normal_parts(actor)
+        self.net = net
+        self.register_buffer("_mid", (high + low) / 2)
+        self.register_buffer("_half", (high - low) / 2)
+        self._lim = 1.0 - torch.finfo(torch.float32).resolution
+        head = actor.module[0]
+        self.in_keys = list(head.in_keys)
+        self.out_keys = list(actor.out_keys)  # loc, scale and the action, as the actor writes
+        if len(self.in_keys) != 1 or self.out_keys[:2] != list(head.out_keys):
+            raise ValueError(
+                "actor must read one observation key and write (loc, scale, action), got "
+                f"in_keys {self.in_keys} and out_keys {self.out_keys}."
+            )
+        device = next(net.parameters()).device
+        self.to(device)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        loc, scale = self.net(tensordict.get(self.in_keys[0]))
+        kind = interaction_type()
+        if kind is InteractionType.RANDOM:
+            noise = torch.empty_like(loc).normal_()
+            u = loc + noise * scale
+        elif kind is None or kind is InteractionType.DETERMINISTIC:
+            u = loc
+        else:
+            raise RuntimeError(
+                f"TanhNormalPolicy has no closed form for exploration type {kind.name}; use "
+                "ExplorationType.RANDOM or ExplorationType.DETERMINISTIC."
+            )
+        action = self._mid + self._half * torch.tanh(u).clamp(-self._lim, self._lim)
+        loc_key, scale_key, action_key = self.out_keys
+        tensordict.set(loc_key, loc)
+        tensordict.set(scale_key, scale)
+        tensordict.set(action_key, action)
+        return tensordict

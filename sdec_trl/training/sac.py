@@ -1,6 +1,7 @@
 """The SDEC-SAC training pipeline (and its MLP-critic baseline), built from TorchRL pieces.
 
-ControlEnv (batched) -> Collector (warm-up with random actions) -> TensorDictReplayBuffer
+ControlEnv (batched) -> Collector (warm-up with random actions, then the actor through
+:class:`~sdec_trl.modules.TanhNormalPolicy`) -> TensorDictReplayBuffer
 (LazyTensorStorage) -> SpectralSACLoss -> one Adam step for actor, critic and temperature ->
 the Polyak update of SoftUpdate's target critic (the last three as one compiled
 :class:`~sdec_trl.training.fused_update.FusedUpdate`, see :meth:`SACTrainer._update`); the shared
@@ -21,7 +22,7 @@ from torchrl.objectives import SoftUpdate
 
 from sdec_trl.envs import ControlEnv
 from sdec_trl.losses import SpectralSACLoss
-from sdec_trl.modules import MLPCritic, SpectralCritic, make_actor
+from sdec_trl.modules import MLPCritic, SpectralCritic, TanhNormalPolicy, make_actor
 from sdec_trl.training.checkpoint import load_replay_buffer_state, replay_buffer_state
 from sdec_trl.training.components import make_features
 from sdec_trl.training.config import SACConfig
@@ -141,7 +142,9 @@ class SACTrainer(RoundsTrainer):
             # the n-step reward sum replaces "reward"; the per-step reward is logged
             steps_key = self.loss.value_estimator.tensor_keys.steps_to_next_obs
             self._in_keys += [steps_key, ("next", "original_reward")]
-        self.build_collector(env, self.actor, postproc=postproc)
+        # the actor's action rule without a TanhNormal object per call: the same draws and
+        # actions (tested), about half the collection cost per frame (benchmarks/RESULTS.md)
+        self.build_collector(env, TanhNormalPolicy(self.actor), postproc=postproc)
         # loss, gradients, Adam and the Polyak update in one (compiled) function
         self._step = FusedUpdate(
             self.loss,
