@@ -230,6 +230,17 @@ def test_tanh_normal_policy_refuses_other_actors():
     net = TensorDictModule(torch.nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])
     with pytest.raises(ValueError, match="ProbabilisticActor"):
         TanhNormalPolicy(net)
+    # a log-probability output is not what the collector's actor writes
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    actor = make_actor(ENV.system, hidden=(8,))
+    with_log_prob = ProbabilisticActor(
+        actor.module[0], in_keys=["loc", "scale"], out_keys=["action"],
+        distribution_class=TanhNormal, return_log_prob=True,
+    )  # fmt: skip
+    assert len(with_log_prob.out_keys) == 4
+    with pytest.raises(ValueError, match="loc, scale, action"):
+        TanhNormalPolicy(with_log_prob)
 
 
 def test_tanh_normal_rsample_matches_torchrl_tanhnormal():

@@ -210,7 +210,11 @@ class TanhNormalPolicy(TensorDictModuleBase):
         head = actor.module[0]
         self.in_keys = list(head.in_keys)
         self.out_keys = list(actor.out_keys)  # loc, scale and the action, as the actor writes
-        if len(self.in_keys) != 1 or self.out_keys[:2] != list(head.out_keys):
+        if (
+            len(self.in_keys) != 1
+            or self.out_keys[:2] != list(head.out_keys)
+            or len(self.out_keys) != 3
+        ):
             raise ValueError(
                 "actor must read one observation key and write (loc, scale, action), got "
                 f"in_keys {self.in_keys} and out_keys {self.out_keys}."
