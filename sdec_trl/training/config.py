@@ -252,7 +252,10 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         buffer_size: replay capacity (frames).
         warmup_steps: frames of uniformly random actions before learning starts (rounded up to
             whole collection rounds of ``num_envs * steps_per_round`` frames).
-        steps_per_round: env steps per env between two rounds of updates.
+        steps_per_round: env steps per env between two rounds of updates. With many envs
+            (cheaper per frame), lower it to keep ``num_envs * steps_per_round`` near the
+            default's 200 frames: the learning curve per update then stays the same
+            (64 x 3 and 200 x 1 measured, benchmarks/RESULTS.md, "Collection").
         updates_per_step: gradient updates per collected frame (the update-to-data ratio).
         compile: run each update (loss, gradients, Adam, the Polyak update) as one graph
             compiled with ``torch.compile``, after a one-off compilation at the first update;
