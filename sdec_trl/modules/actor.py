@@ -179,7 +179,10 @@ class TanhNormalPolicy(TensorDictModuleBase):
     ``1 - 1e-6`` in absolute value, as TorchRL's ``TanhNormal`` does (``safe_tanh``). ``MODE``
     and ``MEAN`` have no closed form for a tanh-Gaussian, and are refused as TorchRL refuses
     them. Like the actor it writes ``loc`` and ``scale`` beside the action, and no
-    log-probability (the SAC loss draws its own actions).
+    log-probability (the SAC loss draws its own actions). It does not call
+    :func:`tanh_normal_rsample`, the loss's draw with its log-density: to collect exactly what
+    the actor collects it follows ``TanhNormal``'s own operations (``loc + eps * scale``, the
+    clamp, then the affine map), which round differently from that function's fused ones.
 
     Args:
         actor (ProbabilisticActor): a ``(loc, scale) -> TanhNormal`` actor (:func:`make_actor`).
