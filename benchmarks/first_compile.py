@@ -30,7 +30,7 @@ settings = json.loads(sys.argv[1])
 import torch
 import torch._inductor.config as inductor_config
 for key, value in settings.items():
-    inductor_config.__setattr__(key, value)
+    setattr(inductor_config, key, value)
 torch.set_num_threads(1)
 from sdec_trl.training.recipes import make_config
 from sdec_trl.training.sac import SACTrainer
