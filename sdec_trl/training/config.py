@@ -258,8 +258,12 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             (64 x 3 and 200 x 1 measured, benchmarks/RESULTS.md, "Collection").
         updates_per_step: gradient updates per collected frame (the update-to-data ratio).
         compile: run each update (loss, gradients, Adam, the Polyak update) as one graph
-            compiled with ``torch.compile``, after a one-off compilation at the first update;
-            falls back to eager execution, with a warning, where compilation fails.
+            compiled with ``torch.compile``, after a one-off compilation at the first update
+            (on a 2-core box 25-36 s with an empty compile cache, 7-9 s from the cache every
+            later run on the machine reads; benchmarks/first_compile.py); falls back to eager
+            execution, with a warning, where compilation fails. Eagerly an update is 4-5 times
+            slower (the pendulum's recipe), so compiling pays for itself after about 200
+            updates from a warm cache and 800 from an empty one.
     """
 
     algo: ClassVar[str] = "sac"
