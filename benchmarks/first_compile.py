@@ -75,7 +75,10 @@ def child(settings: dict, system: str, cache: str, compile_: bool = True) -> dic
     )  # fmt: skip
     for line in out.stdout.splitlines():
         if line.startswith("RESULT "):
-            return json.loads(line[len("RESULT ") :])
+            result = json.loads(line[len("RESULT ") :])
+            if compile_ and not result["compiled"]:  # fell back to eager: the times mean nothing
+                raise RuntimeError(f"the update did not compile:\n{out.stderr[-3000:]}")
+            return result
     raise RuntimeError(f"measurement failed:\n{out.stderr[-3000:]}")
 
 
