@@ -31,7 +31,7 @@ __all__ = ["build_parser", "main"]
 # flags with a name of their own (the rest are --field-name of the config dataclass)
 _ALIASES = {"total_steps": "--steps", "warmup_steps": "--warmup", "updates_per_step": "--utd"}
 _OPTIONAL_INT = {"num_landmarks", "threads"}
-_OPTIONAL_FLOAT = {"target_entropy"}
+_OPTIONAL_FLOAT = {"target_entropy", "failure_reward"}
 _OPTIONAL_FLOATS = {"bandwidth_scales", "landmark_low", "landmark_high", "cost_obs_weights"}
 
 

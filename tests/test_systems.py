@@ -242,3 +242,54 @@ def test_failure_step_replaces_the_reward_only_where_the_next_state_fails():
     pendulum = make_system("pendulum")  # no termination: nothing changes
     reward, failed = pendulum.failure_step(torch.tensor([-1.0]), torch.full((1, 2), 10.0))
     assert reward.tolist() == [-1.0] and failed.tolist() == [False]
+
+
+def _discounted_return(system, policy, state):
+    """The training problem's discounted return (episodes end at the first failure)."""
+    total = torch.zeros(state.shape[0], dtype=state.dtype)
+    alive = torch.ones(state.shape[0], dtype=torch.bool)
+    for t in range(system.horizon):
+        action = policy(state)
+        nxt = system.dynamics(state, action)
+        reward, failed = system.failure_step(system.reward(state, action), nxt)
+        total += alive * system.gamma**t * reward
+        alive &= ~failed
+        state = nxt
+    return total
+
+
+def test_drone_failure_is_free_without_a_failure_reward():
+    """With costs only, a failure that ends the episode ends the costs: spinning the drone over
+    (full differential thrust, about 19 steps to 85 degrees) scores better in the training
+    problem than the LQR hover, which a failure reward of -1 reverses."""
+    from tensordict import TensorDict
+
+    from sdec_trl.baselines.controllers import make_controller
+
+    starts = make_system("quadrotor2d").sample_initial_state(64, torch.Generator().manual_seed(3))
+    spin = torch.tensor([-1.0, 1.0])
+
+    def spin_over(s):
+        return spin.expand(s.shape[0], 2)
+
+    free = make_system("quadrotor2d", terminate=True)
+    controller = make_controller("lqr", make_system("quadrotor2d"))
+
+    def lqr(s):
+        return controller(TensorDict({"state": s}, batch_size=[s.shape[0]]))["action"]
+
+    hover = _discounted_return(free, lqr, starts.clone()).mean()
+    crash = _discounted_return(free, spin_over, starts.clone()).mean()
+    assert crash > hover  # the fault: failing is the better plan
+    priced = make_system("quadrotor2d", terminate=True, failure_reward=-1.0)
+    assert priced.termination_reward == -1.0
+    assert _discounted_return(priced, spin_over, starts.clone()).mean() < hover - 0.5
+    torch.testing.assert_close(_discounted_return(priced, lqr, starts.clone()).mean(), hover)
+
+
+@pytest.mark.parametrize("name", ["pendubot", "quadrotor2d"])
+def test_failure_reward_needs_termination(name):
+    with pytest.raises(ValueError, match=r"failure_reward=-1\.0 needs terminate=True"):
+        make_system(name, failure_reward=-1.0)
+    with pytest.raises(ValueError, match="exceeds reward_max"):
+        make_system(name, terminate=True, failure_reward=1.0)

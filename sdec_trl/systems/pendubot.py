@@ -98,13 +98,19 @@ def failed(state):
     return (th1 < 0.0) | (th1 > math.pi)
 
 
-def make_pendubot(sigma: float = 0.0, terminate: bool = False) -> ControlSystem:
+def make_pendubot(
+    sigma: float = 0.0, terminate: bool = False, failure_reward: float | None = None
+) -> ControlSystem:
     """The pendubot balance task with noise ``sigma * dt`` on both joint velocities.
 
     Args:
         sigma: noise level (``std = sigma * dt``).
         terminate: end episodes when ``theta1`` leaves ``[0, pi]`` (optional, for training).
+        failure_reward: with ``terminate``, the reward of a failed step (None: its own reward,
+            so a failure ends the costs: the training problem's optimum is then to fail fast).
     """
+    if failure_reward is not None and not terminate:
+        raise ValueError(f"failure_reward={failure_reward!r} needs terminate=True.")
     return ControlSystem(
         name="pendubot",
         description="pendubot balance about the upright equilibrium",
@@ -122,6 +128,7 @@ def make_pendubot(sigma: float = 0.0, terminate: bool = False) -> ControlSystem:
         dt=DT,
         gamma=0.99,
         termination=failed if terminate else None,
+        termination_reward=failure_reward,
         observation_low=[-1.0, -1.0, -1.0, -1.0, -5.0, -5.0],
         observation_high=[1.0, 1.0, 1.0, 1.0, 5.0, 5.0],
         target_state=[math.pi / 2, 0.0, 0.0, 0.0],

@@ -66,13 +66,19 @@ def failed(state):
     )
 
 
-def make_quadrotor2d(sigma: float = 0.0, terminate: bool = False) -> ControlSystem:
+def make_quadrotor2d(
+    sigma: float = 0.0, terminate: bool = False, failure_reward: float | None = None
+) -> ControlSystem:
     """The planar quadrotor hover with noise ``sigma * dt`` on ``px``, ``pz`` and ``theta``.
 
     Args:
         sigma: noise level (``std = sigma * dt``).
         terminate: end episodes when ``|px| >= 2``, ``|pz| >= 3`` or ``|theta| >= 85`` degrees.
+        failure_reward: with ``terminate``, the reward of a failed step (None: its own reward,
+            so a failure ends the costs: the training problem's optimum is then to fail fast).
     """
+    if failure_reward is not None and not terminate:
+        raise ValueError(f"failure_reward={failure_reward!r} needs terminate=True.")
     return ControlSystem(
         name="quadrotor2d",
         description="planar quadrotor hover at px = 0, pz = 0.5",
@@ -90,6 +96,7 @@ def make_quadrotor2d(sigma: float = 0.0, terminate: bool = False) -> ControlSyst
         dt=DT,
         gamma=0.99,
         termination=failed if terminate else None,
+        termination_reward=failure_reward,
         observation_low=[-2.0, -5.0, -3.0, -5.0, -1.0, -1.0, -10.0],
         observation_high=[2.0, 5.0, 3.0, 5.0, 1.0, 1.0, 10.0],
         target_state=[0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0],

@@ -56,6 +56,10 @@ class TrainConfig:
             protocol's.
         checkpoint_every: frames between two checkpoints (0: at every evaluation only).
         terminate: use the system's optional training-time failure termination.
+        failure_reward: with ``terminate``, the reward of a failed step, which ends the episode
+            (None: the step's own reward). The pendubot's and the drone's rewards are costs, so
+            without it a failure ends the costs and is the best outcome the training problem
+            has: its optimum is to fail fast (benchmarks/RESULTS.md, finding 16).
         threads: torch intra-op threads (None: the cores idle when training starts, at most
             torch's default; see :func:`~sdec_trl.training.trainer.resolve_threads`).
         device: torch device of the run.
@@ -77,6 +81,7 @@ class TrainConfig:
     eval_seed: int = 20_231_124
     checkpoint_every: int = 0
     terminate: bool = False
+    failure_reward: float | None = None
     threads: int | None = None
     device: str = "cpu"
 
@@ -94,6 +99,16 @@ class TrainConfig:
                 f"terminate=True is the optional training termination of pendubot and "
                 f"quadrotor2d; {self.system!r} has none (the cart-pole always terminates)."
             )
+        if self.failure_reward is not None:
+            if not self.terminate:
+                raise ValueError(
+                    f"failure_reward={self.failure_reward!r} needs terminate=True (it is the "
+                    "reward of the step that ends a training episode by failure)."
+                )
+            if not math.isfinite(float(self.failure_reward)):
+                raise ValueError(
+                    f"failure_reward must be a finite float, got {self.failure_reward!r}."
+                )
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)

@@ -158,6 +158,8 @@ class Trainer:
         torch.manual_seed(config.seed)
         if system is None:
             options = {"terminate": True} if config.terminate else {}
+            if config.failure_reward is not None:
+                options["failure_reward"] = config.failure_reward
             self.train_system = make_system(config.system, config.sigma, **options)
             self.eval_system = make_system(config.system, config.sigma)
         else:
