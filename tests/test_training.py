@@ -377,3 +377,26 @@ def test_n_step_returns_sum_the_discounted_rewards_up_to_the_bootstrap_state():
         assert summary["frames"] == 400
     with pytest.raises(ValueError, match="n_steps"):
         SACConfig(n_steps=0)
+
+
+def test_failure_reward_reaches_the_training_system_only(tmp_path):
+    with pytest.raises(ValueError, match=r"failure_reward=-1\.0 needs terminate=True"):
+        SACConfig(system="quadrotor2d", failure_reward=-1.0)
+    with pytest.raises(ValueError, match="failure_reward must be a finite float"):
+        SACConfig(system="quadrotor2d", terminate=True, failure_reward=float("-inf"))
+    config = SACConfig(
+        system="quadrotor2d",
+        terminate=True,
+        failure_reward=-2.0,
+        num_features=16,
+        total_steps=1100,
+        num_envs=2,
+        compile=False,
+    )
+    trainer = SACTrainer(config, tmp_path / "run", progress=False)
+    try:
+        assert trainer.train_system.termination_reward == -2.0
+        assert trainer.train_system.has_termination
+        assert not trainer.eval_system.has_termination  # the protocol is unchanged
+    finally:
+        trainer.close()

@@ -76,8 +76,8 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
             # -100 the validation starts (--eval-seed 7) give -7.4 and -25.1 at 40k steps (seeds
-            # 1, 2), against -409 (seed 1) with the defaults; -1 leaves failing
-            # the better plan from the states the runs visit, -1625 is too large to learn
+            # 1, 2), against -409 (seed 1) with the defaults; -1 leaves failing the better plan
+            # from the states the runs visit, -1625 is too large to learn
             "mlp": {"terminate": True, "failure_reward": -100.0},
         },
     },
