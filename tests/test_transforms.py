@@ -157,10 +157,12 @@ def test_gradients_flow_through_f_and_r_to_the_action_and_match_finite_differenc
         assert grad.abs().min() > 0  # the action really moves the features
 
 
-@pytest.mark.parametrize("alpha", [0.0, 0.3])
+# alpha > 0 checks the graph break of the overflow check (dynamo and AOTAutograd, as aot_eager
+# runs them); alpha = 0 checks inductor's code of the unrolled projection
+@pytest.mark.parametrize(("alpha", "backend"), [(0.0, "inductor"), (0.3, "aot_eager")])
 # (dynamo, resuming after the overflow check's graph break, reads a non-leaf's .grad)
 @pytest.mark.filterwarnings("ignore:The .grad attribute of a Tensor that is not a leaf")
-def test_compiled_feature_map_equals_eager_values_and_gradients(alpha):
+def test_compiled_feature_map_equals_eager_values_and_gradients(alpha, backend):
     """Under torch.compile the projection is unrolled (see feature_map): same numbers."""
     feats = RandomFourierFeatures(make_system("pendulum"), 64, alpha=alpha, seed=0)
     s = torch.randn(32, 2)
@@ -170,7 +172,7 @@ def test_compiled_feature_map_equals_eager_values_and_gradients(alpha):
     def f(s, a):
         return feats.phi(s, a) @ w
 
-    compiled = torch.compile(f)  # (alpha > 0: the overflow check breaks the graph)
+    compiled = torch.compile(f, backend=backend)  # (alpha > 0: the check breaks the graph)
     eager = f(s, a)
     got = compiled(s, a)
     torch.testing.assert_close(got, eager, rtol=1e-5, atol=1e-5)

@@ -109,10 +109,19 @@ def test_eager_step_equals_backward_adam_and_soft_update(critic):
     assert moved > 1e-3
 
 
-# alpha > 0: the features' overflow check breaks the graph; the step must stay right
-@pytest.mark.parametrize("alpha", [0.0, 0.3])
+def compile_with(monkeypatch, backend):
+    """Make ``torch.compile`` (as FusedUpdate calls it) use ``backend``."""
+    original = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: original(fn, backend=backend, **kw))
+
+
+# alpha > 0: the features' overflow check breaks the graph; the step must stay right. That is
+# dynamo's and AOTAutograd's work, which aot_eager does in full; alpha = 0 checks inductor's code
+# (compiling the graph-broken step's 16 graphs to C++ as well costs about 45 s on 2 cores)
+@pytest.mark.parametrize(("alpha", "backend"), [(0.0, "inductor"), (0.3, "aot_eager")])
 @pytest.mark.filterwarnings("ignore:The .grad attribute of a Tensor that is not a leaf")
-def test_compiled_step_equals_backward_adam_and_soft_update(alpha):
+def test_compiled_step_equals_backward_adam_and_soft_update(alpha, backend, monkeypatch):
+    compile_with(monkeypatch, backend)
     # inductor draws its own random numbers unless told to use eager's generator
     with torch._inductor.config.patch(fallback_random=True):
         _, _, _, _, step = run_pair("rff", 4, True, rtol=1e-4, atol=1e-5, alpha=alpha)
@@ -120,10 +129,12 @@ def test_compiled_step_equals_backward_adam_and_soft_update(alpha):
 
 
 @pytest.mark.filterwarnings("ignore:.*recompile_limit")
-def test_each_instance_compiles_its_own_graph_past_dynamos_recompile_limit():
+def test_each_instance_compiles_its_own_graph_past_dynamos_recompile_limit(monkeypatch):
     # runs one after another in one process (a sweep, a benchmark worker): with one shared
     # code object, instances past dynamo's recompile limit ran eagerly without a word
     from torch._dynamo.utils import counters
+
+    compile_with(monkeypatch, "eager")  # the limit is dynamo's: no backend code is needed
 
     data = batch()
     graphs = []
