@@ -293,3 +293,72 @@ def test_failure_reward_needs_termination(name):
         make_system(name, failure_reward=-1.0)
     with pytest.raises(ValueError, match="exceeds reward_max"):
         make_system(name, terminate=True, failure_reward=1.0)
+
+
+def test_drone_training_cost_is_the_lqr_weights_and_gives_the_action_a_price_at_the_hover():
+    """Finding 17: near the hover the drone's reward barely depends on the action (one step of
+    any thrust, then LQR, costs within 1e-3 of the best), so no fitted critic can rank the
+    actions there; training_cost = c adds c x the LQR's own extra weights, and the same
+    comparison then spans more than 0.1."""
+    from tensordict import TensorDict
+
+    from sdec_trl.baselines.controllers import DEFAULT_OPTIONS, make_controller
+
+    weights = DEFAULT_OPTIONS["quadrotor2d"]["lqr"]  # one set of weights, not two
+    assert weights["state_cost"] == list(quadrotor2d.REGULARISING_STATE_COST)
+    assert weights["action_cost"] == quadrotor2d.REGULARISING_ACTION_COST
+    plain, shaped = make_system("quadrotor2d"), make_system("quadrotor2d", training_cost=300.0)
+    gen = torch.Generator().manual_seed(0)
+    x = plain.sample_initial_state(256, gen, dtype=torch.float64) + torch.randn(
+        256, 6, generator=gen, dtype=torch.float64
+    )
+    x[:, 4] += 2 * math.pi  # the attitude's error is wrapped
+    u = 2 * torch.rand(256, 2, generator=gen, dtype=torch.float64) - 1
+    e = x - plain.target_state
+    e[:, 4] = torch.remainder(e[:, 4] + math.pi, 2 * math.pi) - math.pi  # the shortest way round
+    extra = (e**2 * torch.tensor(weights["state_cost"], dtype=torch.float64)).sum(-1)
+    extra += weights["action_cost"] * ((u - plain.target_action) ** 2).sum(-1)
+    torch.testing.assert_close(shaped.reward(x, u), plain.reward(x, u) - 300.0 * extra)
+    hover_x, hover_u = plain.target_state[None], plain.target_action[None]
+    assert float(shaped.reward(hover_x, hover_u)) == 0.0  # still a cost, zero at the goal
+    controller = make_controller("lqr", plain)
+
+    def lqr(s):
+        return controller(TensorDict({"state": s}, batch_size=[s.shape[0]]))["action"]
+
+    levels = torch.tensor([-1.0, -0.5, 0.0, 0.5, float(hover_u[0, 0]), 1.0], dtype=torch.float64)
+    grid = torch.cartesian_prod(levels, levels)  # with the hover thrust (0.8, 0.8) at index 28
+    at_hover = hover_x.expand(len(grid), 6)
+    spans = []
+    for system in (plain, shaped):  # Q(hover, a) = r + gamma V_LQR(f(hover, a)) over the grid
+        q = system.reward(at_hover, grid) + system.gamma * _discounted_return(
+            system, lqr, system.dynamics(at_hover, grid)
+        )
+        spans.append(float(q.max() - q.min()))
+    assert int(q.argmax()) == 28  # with the cost, the hover thrust is the best first action
+    assert spans[0] < 1e-3 < 0.1 < spans[1]
+
+
+def test_drone_near_failure_region_and_bad_training_options():
+    near = make_system("quadrotor2d", terminate=True, failure_region="near")
+    authors = make_system("quadrotor2d", terminate=True)
+    hover = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0]
+
+    def at(**changes):
+        x = list(hover)
+        for i, v in changes.items():
+            x[int(i[1:])] = v
+        return torch.tensor([x])
+
+    inside = [at(c0=0.49), at(c2=0.01), at(c4=0.78), at(c5=-9.9)]
+    outside = [at(c0=-0.5), at(c2=1.0), at(c4=-math.radians(45.0)), at(c5=10.0)]
+    assert not any(bool(near.is_failure(x)) for x in inside)
+    assert all(bool(near.is_failure(x)) for x in outside)
+    assert not any(bool(authors.is_failure(x)) for x in outside)  # the authors' region is wider
+    with pytest.raises(ValueError, match="failure_region='near' needs terminate=True"):
+        make_system("quadrotor2d", failure_region="near")
+    with pytest.raises(ValueError, match="failure_region must be one of"):
+        make_system("quadrotor2d", terminate=True, failure_region="tight")
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="training_cost must be a finite float >= 0"):
+            make_system("quadrotor2d", training_cost=bad)

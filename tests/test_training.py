@@ -400,3 +400,38 @@ def test_failure_reward_reaches_the_training_system_only(tmp_path):
         assert not trainer.eval_system.has_termination  # the protocol is unchanged
     finally:
         trainer.close()
+
+
+def test_the_drones_training_cost_and_failure_region_reach_the_training_system_only(tmp_path):
+    with pytest.raises(ValueError, match=r"training_cost=1\.0 is an option of quadrotor2d"):
+        SACConfig(system="pendubot", training_cost=1.0)
+    with pytest.raises(ValueError, match="failure_region='near' needs terminate=True"):
+        SACConfig(system="quadrotor2d", failure_region="near")
+    with pytest.raises(ValueError, match="training_cost must be a finite float >= 0"):
+        SACConfig(system="quadrotor2d", training_cost=-1.0)
+    from sdec_trl.cli import build_parser
+
+    args = build_parser().parse_args(
+        ["train", "--system", "quadrotor2d", "--training-cost", "30", "--failure-region", "near"]
+    )
+    assert (args.training_cost, args.failure_region) == (30.0, "near")
+    config = SACConfig(
+        system="quadrotor2d",
+        terminate=True,
+        training_cost=30.0,
+        failure_region="near",
+        num_features=16,
+        total_steps=1100,
+        num_envs=2,
+        compile=False,
+    )
+    trainer = SACTrainer(config, tmp_path / "run", progress=False)
+    try:
+        tilted = torch.tensor([[0.0, 0.0, 0.5, 0.0, 0.9, 0.0]])  # 52 degrees
+        hover = trainer.eval_system.target_action[None].float()
+        assert bool(trainer.train_system.is_failure(tilted))  # the "near" region
+        assert not trainer.eval_system.has_termination  # the protocol is unchanged
+        assert float(trainer.eval_system.reward(tilted, hover)) == 0.0  # the drone's own reward
+        assert float(trainer.train_system.reward(tilted, hover)) < -0.2  # 30 x 0.01 x 0.9^2
+    finally:
+        trainer.close()

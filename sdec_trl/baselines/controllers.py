@@ -26,7 +26,7 @@ from sdec_trl.baselines.lqr import LQRFeedback, linear_quadratic_model, make_lqr
 from sdec_trl.baselines.mpc import OpenLoopILQR, RecedingHorizonILQR
 from sdec_trl.baselines.sampling_mpc import CrossEntropyMPC
 from sdec_trl.checks import check_int
-from sdec_trl.systems import ControlSystem
+from sdec_trl.systems import ControlSystem, quadrotor2d
 
 __all__ = ["CONTROLLERS", "DEFAULT_OPTIONS", "controller_applies", "make_controller"]
 
@@ -76,7 +76,10 @@ DEFAULT_OPTIONS: dict[str, dict[str, dict]] = {
         "energy": {"catch_level": 2.0},
     },
     "quadrotor2d": {
-        "lqr": {"state_cost": [0.0, 0.01, 0.0, 0.01, 0.01, 0.001], "action_cost": 1e-3},
+        "lqr": {
+            "state_cost": list(quadrotor2d.REGULARISING_STATE_COST),
+            "action_cost": quadrotor2d.REGULARISING_ACTION_COST,
+        },
         "ilqr": {"max_iter": 50, "initial_guess": "lqr"},
         "ilqr-mpc": {
             "horizon": 30,

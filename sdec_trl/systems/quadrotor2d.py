@@ -11,7 +11,7 @@ import math
 
 import torch
 
-from sdec_trl.systems._math import rk4
+from sdec_trl.systems._math import rk4, wrap_angle
 from sdec_trl.systems.base import ControlSystem
 
 MASS = 0.027
@@ -58,6 +58,17 @@ def sample_initial_state(batch_size, generator):
     return base + torch.rand(batch_size, 6, generator=generator, device=dev) * scale
 
 
+#: weights of the regularising cost about the hover, ``[px, px_dot, pz, pz_dot, theta,
+#: theta_dot]`` and each rotor: the reward has none of these terms (no curvature in the action),
+#: which LQR needs to be well-posed and a learned critic needs to rank the actions near the
+#: hover (benchmarks/RESULTS.md, finding 17)
+REGULARISING_STATE_COST = (0.0, 0.01, 0.0, 0.01, 0.01, 0.001)
+REGULARISING_ACTION_COST = 1e-3
+#: the ``"near"`` failure region: ``|px|``, ``|pz - 0.5|``, ``|theta|``, ``|theta_dot|`` limits
+NEAR_LIMITS = (0.5, 0.5, math.radians(45.0), 10.0)
+FAILURE_REGIONS = ("authors", "near")
+
+
 def failed(state):
     return (
         (state[..., 0].abs() >= 2.0)
@@ -66,26 +77,76 @@ def failed(state):
     )
 
 
+def failed_near(state):
+    px, dz, theta, rate = NEAR_LIMITS
+    return (
+        (state[..., 0].abs() >= px)
+        | ((state[..., 2] - HOVER_HEIGHT).abs() >= dz)
+        | (state[..., 4].abs() >= theta)
+        | (state[..., 5].abs() >= rate)
+    )
+
+
+def regularising_cost(state, action):
+    """``e^T Q e + R |a - a*|^2`` about the hover, with the weights above."""
+    error = state - state.new_tensor([0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0])
+    error = torch.cat([error[..., :4], wrap_angle(error[..., 4:5]), error[..., 5:]], -1)
+    cost = (error * error * state.new_tensor(REGULARISING_STATE_COST)).sum(-1)
+    return cost + REGULARISING_ACTION_COST * ((action - HOVER_ACTION) ** 2).sum(-1)
+
+
 def make_quadrotor2d(
-    sigma: float = 0.0, terminate: bool = False, failure_reward: float | None = None
+    sigma: float = 0.0,
+    terminate: bool = False,
+    failure_reward: float | None = None,
+    training_cost: float = 0.0,
+    failure_region: str = "authors",
 ) -> ControlSystem:
     """The planar quadrotor hover with noise ``sigma * dt`` on ``px``, ``pz`` and ``theta``.
 
     Args:
         sigma: noise level (``std = sigma * dt``).
-        terminate: end episodes when ``|px| >= 2``, ``|pz| >= 3`` or ``|theta| >= 85`` degrees.
+        terminate: end episodes on failure (see ``failure_region``).
         failure_reward: with ``terminate``, the reward of a failed step (None: its own reward,
             so a failure ends the costs: the training problem's optimum is then to fail fast).
+        training_cost: ``c >= 0``: the reward also pays ``c`` times :func:`regularising_cost`
+            (velocities, attitude, rate and thrust about the hover, the weights the library's
+            LQR adds). A training option: the drone's reward has no curvature in the action,
+            so near the hover no fitted critic can rank the actions without it (finding 17);
+            it biases the optimum: the LQR of the cost with ``c = 300`` scores -0.91 on the
+            drone's own reward (sigma 0, the protocol's starts), the plain LQR -0.18.
+        failure_region: with ``terminate``, ``"authors"`` (``|px| >= 2``, ``|pz| >= 3`` or
+            ``|theta| >= 85`` degrees) or ``"near"`` (``|px| >= 0.5``, ``|pz - 0.5| >= 0.5``,
+            ``|theta| >= 45`` degrees or ``|theta_dot| >= 10`` rad/s: what a hover controller
+            never visits, so the critic fits values over a small region).
     """
     if failure_reward is not None and not terminate:
         raise ValueError(f"failure_reward={failure_reward!r} needs terminate=True.")
+    if failure_region not in FAILURE_REGIONS:
+        raise ValueError(
+            f"failure_region must be one of {list(FAILURE_REGIONS)}, got {failure_region!r}."
+        )
+    if failure_region != "authors" and not terminate:
+        raise ValueError(f"failure_region={failure_region!r} needs terminate=True.")
+    if not (math.isfinite(float(training_cost)) and training_cost >= 0.0):
+        raise ValueError(f"training_cost must be a finite float >= 0, got {training_cost!r}.")
+    if training_cost > 0.0:
+        c = float(training_cost)
+
+        def cost(state, action):
+            return reward(state, action) - c * regularising_cost(state, action)
+    else:
+        cost = reward
+    termination = None
+    if terminate:
+        termination = failed_near if failure_region == "near" else failed
     return ControlSystem(
         name="quadrotor2d",
         description="planar quadrotor hover at px = 0, pz = 0.5",
         state_dim=6,
         action_dim=2,
         dynamics=dynamics,
-        reward=reward,
+        reward=cost,
         reward_max=0.0,  # a cost: every reward is <= 0
         observe=observe,
         sample_initial_state=sample_initial_state,
@@ -95,7 +156,7 @@ def make_quadrotor2d(
         horizon=180,
         dt=DT,
         gamma=0.99,
-        termination=failed if terminate else None,
+        termination=termination,
         termination_reward=failure_reward,
         observation_low=[-2.0, -5.0, -3.0, -5.0, -1.0, -1.0, -10.0],
         observation_high=[2.0, 5.0, 3.0, 5.0, 1.0, 1.0, 10.0],

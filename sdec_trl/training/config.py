@@ -19,6 +19,9 @@ from sdec_trl.checks import (
     check_real,
 )
 
+#: built-in systems that have no drone-only training option (training_cost, failure_region)
+SYSTEMS_WITHOUT_DRONE_OPTIONS = ("pendulum", "pendubot", "cartpole")
+
 __all__ = [
     "FEATURES",
     "CollectionRounds",
@@ -60,6 +63,13 @@ class TrainConfig:
             (None: the step's own reward). The pendubot's and the drone's rewards are costs, so
             without it a failure ends the costs and is the best outcome the training problem
             has: its optimum is to fail fast (benchmarks/RESULTS.md, finding 16).
+        training_cost: the drone's training reward also pays this many times its regularising
+            cost (velocities, attitude, rate and thrust about the hover; 0: none). Its reward
+            has no curvature in the action, so near the hover no fitted critic ranks the
+            actions without it (finding 17). Training only; the evaluation keeps the reward.
+        failure_region: with ``terminate``, the drone's failure region: ``"authors"`` or
+            ``"near"`` (0.5 m, 45 degrees or 10 rad/s from the hover; see
+            :func:`~sdec_trl.systems.quadrotor2d.make_quadrotor2d`).
         threads: torch intra-op threads (None: the cores idle when training starts, at most
             torch's default; see :func:`~sdec_trl.training.trainer.resolve_threads`).
         device: torch device of the run.
@@ -82,6 +92,8 @@ class TrainConfig:
     checkpoint_every: int = 0
     terminate: bool = False
     failure_reward: float | None = None
+    training_cost: float = 0.0
+    failure_region: str = "authors"
     threads: int | None = None
     device: str = "cpu"
 
@@ -109,6 +121,26 @@ class TrainConfig:
                 raise ValueError(
                     f"failure_reward must be a finite float, got {self.failure_reward!r}."
                 )
+
+        drone_only = {"training_cost": 0.0, "failure_region": "authors"}
+        for name, default in drone_only.items():
+            if getattr(self, name) != default and self.system in SYSTEMS_WITHOUT_DRONE_OPTIONS:
+                raise ValueError(
+                    f"{name}={getattr(self, name)!r} is an option of quadrotor2d; "
+                    f"{self.system!r} has none."
+                )
+        cost = self.training_cost
+        if not (isinstance(cost, int | float) and math.isfinite(cost) and cost >= 0.0):
+            raise ValueError(f"training_cost must be a finite float >= 0, got {cost!r}.")
+        if self.failure_region not in ("authors", "near"):
+            raise ValueError(
+                f"failure_region must be 'authors' or 'near', got {self.failure_region!r}."
+            )
+        if self.failure_region != "authors" and not self.terminate:
+            raise ValueError(
+                f"failure_region={self.failure_region!r} needs terminate=True (it is where a "
+                "training episode ends by failure)."
+            )
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)

@@ -160,6 +160,11 @@ class Trainer:
             options = {"terminate": True} if config.terminate else {}
             if config.failure_reward is not None:
                 options["failure_reward"] = config.failure_reward
+            # drone-only options, passed only when set (a user's factory may not take them)
+            if config.training_cost != 0.0:
+                options["training_cost"] = config.training_cost
+            if config.failure_region != "authors":
+                options["failure_region"] = config.failure_region
             self.train_system = make_system(config.system, config.sigma, **options)
             self.eval_system = make_system(config.system, config.sigma)
         else:
