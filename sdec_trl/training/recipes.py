@@ -52,20 +52,22 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
                 "value_cap": True,
             },
         },
-        # random features: the authors' settings (4096 features, batch 1024, 5000 warm-up
-        # steps, reward x10, termination): -2.56 at 60k steps (one seed) where no cheaper
-        # setting tried (512 features with or without termination, reward scaling, bandwidth
-        # scales) beat holding the hover thrust open loop (-21) within 20k steps; about 14
-        # updates/s on one thread. Nystrom: the same but the default 512 features (= landmarks),
-        # chosen for cost and not measured for learning: with 4096 landmarks each sample is a
-        # 4096 x 4096 projection, under 1 update/s on one thread (1024: about 3/s; 512: 10/s)
+        # random features: a regularising cost in the training reward (300 times the LQR's
+        # extra weights: velocities, attitude, rate, thrust about the hover) and the "near"
+        # failure region priced at -300. The drone's reward has no curvature in the action,
+        # so near the hover no fitted critic ranks the actions (finding 17); with the cost,
+        # 512 features (batch 256) reach -8.6 and -45.8 at 20k steps on validation starts
+        # (--eval-seed 7, seeds 1, 2), against -500 to -2000 without it and -400 to -800 for
+        # the authors' settings (4096 features, batch 1024, reward x10), which ran at 14
+        # updates/s. Nystrom: the authors' settings, but the default 512 features (=
+        # landmarks), chosen for cost and not measured for learning (4096 landmarks: under 1
+        # update/s on one thread)
         "quadrotor2d": {
             "rff": {
-                "num_features": 4096,
-                "batch_size": 1024,
-                "warmup_steps": 5000,
-                "reward_scale": 10.0,
                 "terminate": True,
+                "failure_reward": -300.0,
+                "training_cost": 300.0,
+                "failure_region": "near",
             },
             "nystrom": {
                 "batch_size": 1024,
