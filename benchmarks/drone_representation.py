@@ -340,21 +340,23 @@ def main() -> None:
         "| features | m | bandwidth | LayerNorm | fit RMS | greedy at the hover | greedy return | seconds |"
     )
     print("|---|---|---|---|---|---|---|---|")
+
+    def report(label, q_fn, rms, t0):
+        """One row: the fit, the greedy action at the hover and the greedy policy's return."""
+        greedy = GreedyPolicy(q_fn, args.grid)
+        at_goal = greedy(x_goal)[0].tolist()
+        policy = TensorDictModule(Hold(greedy, args.repeat), in_keys=["state"], out_keys=["action"])
+        ret = evaluate_policy(policy, evaluation, **kw).mean
+        print(
+            f"| {label} | {rms:.4f} | ({at_goal[0]:+.2f}, {at_goal[1]:+.2f}) | {ret:.3f} "
+            f"| {time.perf_counter() - t0:.0f} |",
+            flush=True,
+        )
+
     if args.mlp_steps:
         t0 = time.perf_counter()
         q_fn, rms = fit_mlp(decide, s, a, q, args.mlp_steps, args.seed)
-        greedy = GreedyPolicy(q_fn, args.grid)
-        at_goal = greedy(x_goal)[0].tolist()
-        ret = evaluate_policy(
-            TensorDictModule(Hold(greedy, args.repeat), in_keys=["state"], out_keys=["action"]),
-            evaluation,
-            **kw,
-        ).mean
-        print(
-            f"| mlp [obs(s), a] | 2 x 256 | | | {rms:.4f} | ({at_goal[0]:+.2f}, {at_goal[1]:+.2f}) "
-            f"| {ret:.3f} | {time.perf_counter() - t0:.0f} |",
-            flush=True,
-        )
+        report("mlp [obs(s), a] | 2 x 256 | |", q_fn, rms, t0)
     for kind, m, bw, norm in itertools.product(
         args.features, args.num_features, args.bandwidths, args.normalize
     ):
@@ -369,17 +371,11 @@ def main() -> None:
         )
         features = make_features(config, decide)
         w, rms = fit_head(features, s, a, target, args.ridge, bool(norm))
-        greedy = GreedyPolicy(spectral_q(decide, features, w, bool(norm)), args.grid)
-        at_goal = greedy(x_goal)[0].tolist()
-        ret = evaluate_policy(
-            TensorDictModule(Hold(greedy, args.repeat), in_keys=["state"], out_keys=["action"]),
-            evaluation,
-            **kw,
-        ).mean
-        print(
-            f"| {kind} | {m} | {bw} | {bool(norm)} | {rms:.4f} | ({at_goal[0]:+.2f}, {at_goal[1]:+.2f}) "
-            f"| {ret:.3f} | {time.perf_counter() - t0:.0f} |",
-            flush=True,
+        report(
+            f"{kind} | {m} | {bw} | {bool(norm)}",
+            spectral_q(decide, features, w, bool(norm)),
+            rms,
+            t0,
         )
 
 

@@ -379,21 +379,26 @@ def test_n_step_returns_sum_the_discounted_rewards_up_to_the_bootstrap_state():
         SACConfig(n_steps=0)
 
 
+def _drone_trainer(tmp_path, **options):
+    """A small drone trainer with termination and the training ``options`` (not trained)."""
+    config = SACConfig(
+        system="quadrotor2d",
+        terminate=True,
+        num_features=16,
+        total_steps=1100,
+        num_envs=2,
+        compile=False,
+        **options,
+    )
+    return SACTrainer(config, tmp_path / "run", progress=False)
+
+
 def test_failure_reward_reaches_the_training_system_only(tmp_path):
     with pytest.raises(ValueError, match=r"failure_reward=-1\.0 needs terminate=True"):
         SACConfig(system="quadrotor2d", failure_reward=-1.0)
     with pytest.raises(ValueError, match="failure_reward must be a finite float"):
         SACConfig(system="quadrotor2d", terminate=True, failure_reward=float("-inf"))
-    config = SACConfig(
-        system="quadrotor2d",
-        terminate=True,
-        failure_reward=-2.0,
-        num_features=16,
-        total_steps=1100,
-        num_envs=2,
-        compile=False,
-    )
-    trainer = SACTrainer(config, tmp_path / "run", progress=False)
+    trainer = _drone_trainer(tmp_path, failure_reward=-2.0)
     try:
         assert trainer.train_system.termination_reward == -2.0
         assert trainer.train_system.has_termination
@@ -415,17 +420,7 @@ def test_the_drones_training_cost_and_failure_region_reach_the_training_system_o
         ["train", "--system", "quadrotor2d", "--training-cost", "30", "--failure-region", "near"]
     )
     assert (args.training_cost, args.failure_region) == (30.0, "near")
-    config = SACConfig(
-        system="quadrotor2d",
-        terminate=True,
-        training_cost=30.0,
-        failure_region="near",
-        num_features=16,
-        total_steps=1100,
-        num_envs=2,
-        compile=False,
-    )
-    trainer = SACTrainer(config, tmp_path / "run", progress=False)
+    trainer = _drone_trainer(tmp_path, training_cost=30.0, failure_region="near")
     try:
         tilted = torch.tensor([[0.0, 0.0, 0.5, 0.0, 0.9, 0.0]])  # 52 degrees
         hover = trainer.eval_system.target_action[None].float()
