@@ -61,7 +61,8 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # the authors' settings (4096 features, batch 1024, reward x10), which ran at 14
         # updates/s. Nystrom: the authors' settings, but the default 512 features (=
         # landmarks), chosen for cost and not measured for learning (4096 landmarks: under 1
-        # update/s on one thread)
+        # update/s on one thread); with the random features' cost and region it reaches -24
+        # at 10k steps, then comes apart (-90, -2485 at 20k; finding 17)
         "quadrotor2d": {
             "rff": {
                 "terminate": True,
