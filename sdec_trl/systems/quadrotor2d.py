@@ -7,6 +7,7 @@ The goal is to hover at ``px = 0, pz = 0.5``.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -95,6 +96,10 @@ def regularising_cost(state, action):
     return cost + REGULARISING_ACTION_COST * ((action - HOVER_ACTION) ** 2).sum(-1)
 
 
+def _costed_reward(state, action, c):
+    return reward(state, action) - c * regularising_cost(state, action)
+
+
 def make_quadrotor2d(
     sigma: float = 0.0,
     terminate: bool = False,
@@ -130,13 +135,8 @@ def make_quadrotor2d(
         raise ValueError(f"failure_region={failure_region!r} needs terminate=True.")
     if not (math.isfinite(float(training_cost)) and training_cost >= 0.0):
         raise ValueError(f"training_cost must be a finite float >= 0, got {training_cost!r}.")
-    if training_cost > 0.0:
-        c = float(training_cost)
-
-        def cost(state, action):
-            return reward(state, action) - c * regularising_cost(state, action)
-    else:
-        cost = reward
+    # a module-level function (picklable, like the rest of the system's functions)
+    cost = functools.partial(_costed_reward, c=float(training_cost)) if training_cost else reward
     termination = None
     if terminate:
         termination = failed_near if failure_region == "near" else failed
