@@ -18,6 +18,7 @@ from sdec_trl.checks import (
     check_positive_sequence,
     check_real,
 )
+from sdec_trl.systems.quadrotor2d import FAILURE_REGIONS
 
 #: built-in systems that have no drone-only training option (training_cost, failure_region)
 SYSTEMS_WITHOUT_DRONE_OPTIONS = ("pendulum", "pendubot", "cartpole")
@@ -132,9 +133,10 @@ class TrainConfig:
         cost = self.training_cost
         if not (isinstance(cost, int | float) and math.isfinite(cost) and cost >= 0.0):
             raise ValueError(f"training_cost must be a finite float >= 0, got {cost!r}.")
-        if self.failure_region not in ("authors", "near"):
+        if self.failure_region not in FAILURE_REGIONS:
             raise ValueError(
-                f"failure_region must be 'authors' or 'near', got {self.failure_region!r}."
+                f"failure_region must be one of {list(FAILURE_REGIONS)}, got "
+                f"{self.failure_region!r}."
             )
         if self.failure_region != "authors" and not self.terminate:
             raise ValueError(
