@@ -107,30 +107,11 @@ def repeated(system, k):
     return make_quadrotor2d_like(system, dynamics, reward, k)
 
 
-def shaped(system, c):
-    """The drone whose training reward also pays ``c`` times the LQR's extra quadratic costs
-    (``DEFAULT_OPTIONS["quadrotor2d"]["lqr"]``: velocities, attitude, rate, thrust about the hover);
-    ``c = 0``: the reward as it is."""
-    if c == 0:
-        return system
-    weights = DEFAULT_OPTIONS["quadrotor2d"]["lqr"]
-    q = c * torch.as_tensor(weights["state_cost"], dtype=F64)
-    r_u = c * float(weights["action_cost"])
-    target_x, target_u = system.target_state.to(F64), system.target_action.to(F64)
-
-    def reward(x, a):
-        extra = (system.state_error(x.to(F64), target_x) ** 2 * q).sum(-1)
-        extra = extra + r_u * ((a.to(F64) - target_u) ** 2).sum(-1)
-        return system.reward(x, a) - extra.to(x.dtype)
-
-    return make_quadrotor2d_like(system, system.dynamics, reward, 1, name=f"shaped {c}")
-
-
-def make_quadrotor2d_like(system, dynamics, reward, k, name=None):
+def make_quadrotor2d_like(system, dynamics, reward, k):
     from sdec_trl.systems.base import ControlSystem
 
     return ControlSystem(
-        name=name or f"{system.name}_x{k}",
+        name=f"{system.name}_x{k}",
         description=f"{system.description}, every {k} steps",
         state_dim=system.state_dim,
         action_dim=system.action_dim,
@@ -291,8 +272,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(args.seed)
-    plain = make_quadrotor2d(0.0, terminate=True, failure_reward=args.failure_reward)
-    train = shaped(plain, args.shaping)
+    train = make_quadrotor2d(
+        0.0, terminate=True, failure_reward=args.failure_reward, training_cost=args.shaping
+    )
     weights = DEFAULT_OPTIONS["quadrotor2d"]["lqr"]
     scale = max(args.shaping, 1.0)  # the LQR of the shaped cost (c <= 1: the library's)
     lqr = make_controller(
