@@ -18,10 +18,8 @@ from sdec_trl.checks import (
     check_positive_sequence,
     check_real,
 )
+from sdec_trl.systems import SYSTEMS
 from sdec_trl.systems.quadrotor2d import FAILURE_REGIONS
-
-#: built-in systems that have no drone-only training option (training_cost, failure_region)
-SYSTEMS_WITHOUT_DRONE_OPTIONS = ("pendulum", "pendubot", "cartpole")
 
 __all__ = [
     "FEATURES",
@@ -124,8 +122,10 @@ class TrainConfig:
                 )
 
         drone_only = {"training_cost": 0.0, "failure_region": "authors"}
+        # a built-in system other than the drone (a user's factory may take them)
+        other = self.system in SYSTEMS and self.system != "quadrotor2d"
         for name, default in drone_only.items():
-            if getattr(self, name) != default and self.system in SYSTEMS_WITHOUT_DRONE_OPTIONS:
+            if getattr(self, name) != default and other:
                 raise ValueError(
                     f"{name}={getattr(self, name)!r} is an option of quadrotor2d; "
                     f"{self.system!r} has none."
