@@ -30,7 +30,7 @@ __all__ = ["build_parser", "main"]
 
 # flags with a name of their own (the rest are --field-name of the config dataclass)
 _ALIASES = {"total_steps": "--steps", "warmup_steps": "--warmup", "updates_per_step": "--utd"}
-_OPTIONAL_INT = {"num_landmarks", "threads"}
+_OPTIONAL_INT = {"num_landmarks", "threads", "validation_seed"}
 _OPTIONAL_FLOAT = {"target_entropy", "failure_reward"}
 _OPTIONAL_FLOATS = {"bandwidth_scales", "landmark_low", "landmark_high", "cost_obs_weights"}
 
@@ -122,6 +122,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         f"in {summary['elapsed_s']:.1f} s; final evaluation return "
         f"{summary['final_return_mean']:.2f} +- {summary['final_return_std']:.2f}; run folder {out}"
     )
+    best = summary.get("best")
+    if best is not None:
+        print(
+            f"best validation return {best['validation_mean']:.2f} (seed "
+            f"{config.validation_seed}) at {best['frames']} frames, whose evaluation return is "
+            f"{best['mean']:.2f} +- {best['std']:.2f}: {Path(out) / 'best.pt'} (sdec-trl eval "
+            f"{out} --best)"
+        )
     return 0
 
 
@@ -150,7 +158,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.run_dir is not None:
         from sdec_trl.training.registry import load_run_policy
 
-        policy, system, config, frames = load_run_policy(args.run_dir, args.checkpoint)
+        checkpoint = args.checkpoint
+        if args.best:
+            if checkpoint is not None:
+                raise ValueError("give --best or --checkpoint, not both.")
+            checkpoint = Path(args.run_dir) / "best.pt"
+            if not checkpoint.exists():
+                raise ValueError(
+                    f"{args.run_dir} has no best.pt: it is written by runs trained with "
+                    "--validation-seed."
+                )
+        policy, system, config, frames = load_run_policy(args.run_dir, checkpoint)
         sigma = config.sigma if args.sigma is None else args.sigma
         if sigma != config.sigma:
             system = make_system(config.system, sigma)
@@ -374,6 +392,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="evaluate a saved policy or a model-based controller")
     p.add_argument("run_dir", nargs="?", default=None, help="a run folder of `sdec-trl train`")
     p.add_argument("--checkpoint", default=None, help="a checkpoint file (default: the run's)")
+    p.add_argument(
+        "--best",
+        action="store_true",
+        help="the run's best-validation checkpoint (best.pt, runs with --validation-seed)",
+    )
     p.add_argument("--controller", default=None, help="a baseline controller instead of a run")
     p.add_argument("--system", default=None, help=_SYSTEM_HELP)
     p.add_argument("--sigma", type=float, default=None, help="noise level (default: the run's)")

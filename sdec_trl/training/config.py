@@ -56,6 +56,13 @@ class TrainConfig:
         eval_seed: seed of the evaluation starts and noise; the protocol's fixed seed by
             default. Tune settings with another one (validation starts), then report on the
             protocol's.
+        validation_seed: seed of validation starts (None: no validation). When set, every
+            evaluation also runs the policy on these starts (``eval_episodes`` of them) and the
+            checkpoint with the best validation return so far is kept as ``best.pt`` beside
+            the latest one: the policy a user deploys is chosen on starts of its own, never
+            on the protocol's, which then reports it without bias. It must differ from
+            ``eval_seed``. SAC's evaluations swing between checkpoints (a pendubot seed that
+            swings up at 50k steps and falls at 60k: benchmarks/RESULTS.md, finding 18).
         checkpoint_every: frames between two checkpoints (0: at every evaluation only).
         terminate: use the system's optional training-time failure termination.
         failure_reward: with ``terminate``, the reward of a failed step, which ends the episode
@@ -88,6 +95,7 @@ class TrainConfig:
     eval_every: int = 2_500
     eval_episodes: int = 50
     eval_seed: int = 20_231_124
+    validation_seed: int | None = None
     checkpoint_every: int = 0
     terminate: bool = False
     failure_reward: float | None = None
@@ -101,6 +109,12 @@ class TrainConfig:
             raise ValueError(f"system must be a non-empty name, got {self.system!r}.")
         check_int("seed", self.seed, 0)
         check_int("eval_seed", self.eval_seed, 0)
+        check_int("validation_seed", self.validation_seed, 0, optional=True)
+        if self.validation_seed is not None and self.validation_seed == self.eval_seed:
+            raise ValueError(
+                f"validation_seed must differ from eval_seed ({self.eval_seed}): a policy chosen "
+                "on the starts that then report it is tuned to its test set."
+            )
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes"):
             check_int(name, getattr(self, name))
         check_int("checkpoint_every", self.checkpoint_every, 0)

@@ -6,6 +6,8 @@ Layout of ``RUN_DIR`` (everything a run writes; nothing else in the folder is ev
     config.json             the run's configuration (plain JSON of a TrainConfig)
     checkpoint.pt           the latest checkpoint, written atomically (write, fsync, rename),
                             loaded with ``weights_only=True`` (sdec_trl.training.checkpoint)
+    best.pt                 with ``validation_seed``: the checkpoint of the best validation
+                            return so far, written the same way
     logs/scalars/*/NAME.csv TorchRL CSVLogger scalars, ``step,value`` lines
                             (``train/``, ``eval/``, ``time/``, ``lspe/``, ``npg/``)
     evaluations.csv         one row per ``sdec-trl eval`` of the saved policy
@@ -38,6 +40,7 @@ __all__ = ["RunDirectory", "RunPlan", "append_evaluation_row", "read_scalar"]
 MARKER_FILE = ".sdec-trl-run"
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"
+BEST_FILE = "best.pt"
 LOG_NAME = "logs"
 EVALUATIONS_FILE = "evaluations.csv"
 #: Empty folders TorchRL's CSVLogger creates beside ``scalars/``.
@@ -79,6 +82,10 @@ class RunDirectory:
     @property
     def checkpoint_path(self) -> Path:
         return self.path / CHECKPOINT_FILE
+
+    @property
+    def best_path(self) -> Path:
+        return self.path / BEST_FILE
 
     @property
     def logs_path(self) -> Path:
@@ -177,15 +184,17 @@ class RunDirectory:
             config.save(self.config_path)
         except OSError as err:
             raise ValueError(f"cannot write the run folder {self.path}: {err}") from None
-        remove_stale_temporaries(self.checkpoint_path)
+        for path in (self.checkpoint_path, self.best_path):
+            remove_stale_temporaries(path)
         self.truncate_logs(frames if plan.mode == "resume" else -1)
 
     def clear(self) -> None:
         """Removes what a run writes (see the module docstring), and nothing else."""
-        for p in (self.marker_path, self.config_path, self.checkpoint_path):
+        for p in (self.marker_path, self.config_path, self.checkpoint_path, self.best_path):
             p.unlink(missing_ok=True)
         (self.path / EVALUATIONS_FILE).unlink(missing_ok=True)
-        remove_stale_temporaries(self.checkpoint_path)
+        for path in (self.checkpoint_path, self.best_path):
+            remove_stale_temporaries(path)
         for file in self.log_files():
             file.unlink()
         if self.logs_path.is_dir():
@@ -203,6 +212,10 @@ class RunDirectory:
     def save_checkpoint(self, state: dict[str, Any]) -> Path:
         """Writes ``state`` atomically: a crash leaves the previous checkpoint intact."""
         return save_checkpoint_file(state, self.checkpoint_path)
+
+    def save_best(self, state: dict[str, Any]) -> Path:
+        """Writes ``state`` atomically as the best-validation checkpoint (``best.pt``)."""
+        return save_checkpoint_file(state, self.best_path)
 
     def load_checkpoint(self, path: str | Path | None = None) -> dict[str, Any]:
         """Reads a checkpoint (this folder's by default) safely (``weights_only=True``); its

@@ -174,6 +174,7 @@ class Trainer:
         self.eval_seconds = 0.0
         self.last_eval_frames = -1
         self.evaluations: list[dict[str, float]] = []
+        self._best_pending = False  # the next checkpoint is also the best-validation one
         self.build()
         if plan.checkpoint is not None:
             self._restore(plan.checkpoint)
@@ -259,23 +260,39 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
 
     def save_checkpoint(self) -> Path:
-        return self.run.save_checkpoint(self.state_dict())
+        """Writes the checkpoint; after an evaluation that beat the best validation return so
+        far, first as ``best.pt`` too (a crash between the two leaves a ``best.pt`` that an
+        exact resume rewrites with the same state)."""
+        state = self.state_dict()
+        if self._best_pending:
+            self.run.save_best(state)
+            self._best_pending = False
+        return self.run.save_checkpoint(state)
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self) -> EvaluationResult:
-        """The protocol of docs/systems.md on the noise-level system, reward scale 1."""
+    def evaluate(self, seed: int | None = None) -> EvaluationResult:
+        """The protocol of docs/systems.md on the noise-level system, reward scale 1, from
+        the starts of ``seed`` (default: ``config.eval_seed``)."""
         return evaluate_policy(
             self.policy(),
             self.eval_system,
             num_episodes=self.config.eval_episodes,
-            seed=self.config.eval_seed,
+            seed=self.config.eval_seed if seed is None else seed,
             device=self.device,
         )
 
+    def best_evaluation(self) -> dict[str, float] | None:
+        """The evaluation record with the best validation return (None without
+        ``validation_seed``, or before the first evaluation); ``best.pt`` holds its state."""
+        scored = [e for e in self.evaluations if "validation_mean" in e]
+        return max(scored, key=lambda e: e["validation_mean"]) if scored else None
+
     def _evaluate_and_log(self) -> EvaluationResult:
         t0 = time.perf_counter()
+        validation_seed = self.config.validation_seed
         with self._phase("evaluation"):
             result = self.evaluate()
+            validation = None if validation_seed is None else self.evaluate(validation_seed)
         self.eval_seconds += time.perf_counter() - t0
         self.last_eval_frames = self.frames
         record = {
@@ -284,6 +301,15 @@ class Trainer:
             "std": result.std,
             "elapsed": self.elapsed,
         }
+        if validation is not None:
+            best = self.best_evaluation()
+            # ties keep the earlier policy; a non-finite validation return never wins
+            self._best_pending = math.isfinite(validation.mean) and (
+                best is None or validation.mean > best["validation_mean"]
+            )
+            record.update(validation_mean=validation.mean, validation_std=validation.std)
+            self.logger.log_scalar("eval/validation_mean", validation.mean, step=self.frames)
+            self.logger.log_scalar("eval/validation_std", validation.std, step=self.frames)
         self.evaluations.append(record)
         self.logger.log_scalar("eval/return_mean", result.mean, step=self.frames)
         self.logger.log_scalar("eval/return_std", result.std, step=self.frames)
@@ -359,6 +385,7 @@ class Trainer:
             "eval_s": self.eval_seconds,
             "final_return_mean": last.get("mean", math.nan),
             "final_return_std": last.get("std", math.nan),
+            "best": self.best_evaluation(),
             "updates": self.updates,
             "evaluations": list(self.evaluations),
         }
