@@ -279,3 +279,16 @@ def test_the_alpha_sweep_runs_at_bandwidth_1_whatever_the_recipe():
     rff = [dict(t.settings) for t in alpha if t.method == "sdec-rff"]
     assert len(rff) == 2 and all(s["bandwidth"] == 1.0 for s in rff)
     assert all("bandwidth" not in dict(t.settings) for t in alpha if t.method == "sdec-nystrom")
+
+
+def test_a_cell_of_validated_runs_reports_the_chosen_checkpoints():
+    from sdec_trl.benchmark.report import _cell
+
+    def record(final, selected):
+        std = {"final_std": 1.0, "selected_std": None if selected is None else 2.0}
+        return {"status": "done", "final_mean": final, "selected_mean": selected, **std}
+
+    assert _cell([record(-30.0, -10.0), record(-50.0, -20.0)]) == (
+        "-15.0 +- 2.0 (chosen on validation starts)"
+    )
+    assert _cell([record(-30.0, None), record(-50.0, None)]) == "-40.0 +- 1.0"

@@ -26,6 +26,9 @@ RESULT_FIELDS = (
     "final_std",
     "best_mean",
     "best_std",
+    "selected_mean",
+    "selected_std",
+    "selected_frames",
     "frames",
     "wall_s",
     "updates_per_s",
@@ -71,11 +74,15 @@ def _cell(records) -> str:
     failed = len(records) - len(done) - pending
     if not done:
         return ("failed" if failed else "pending") if records else ""
-    mean = np.mean([r["final_mean"] for r in done])
-    std = np.mean([r["final_std"] for r in done])
+    # runs with a validation_seed report the checkpoint chosen on their validation starts
+    chosen = all(r.get("selected_mean") is not None for r in done)
+    key = "selected" if chosen else "final"
+    mean = np.mean([r[f"{key}_mean"] for r in done])
+    std = np.mean([r[f"{key}_std"] for r in done])
     digits = 3 if abs(mean) < 10 else 1
     text = f"{mean:.{digits}f} +- {std:.{digits}f}"
-    notes = [f"{n} {what}" for n, what in ((failed, "failed"), (pending, "pending")) if n]
+    notes = ["chosen on validation starts"] if chosen else []
+    notes += [f"{n} {what}" for n, what in ((failed, "failed"), (pending, "pending")) if n]
     return text + (f" ({', '.join(notes)})" if notes else "")
 
 

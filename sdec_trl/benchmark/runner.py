@@ -74,7 +74,10 @@ def run_trial(trial: Trial, root: str | Path) -> dict[str, Any]:
     """Runs (or finishes, or reads back) one trial; returns its result record.
 
     The record: the trial's fields, ``status`` (``"done"``), ``final_mean`` / ``final_std``
-    (the last evaluation), ``best_mean`` / ``best_std`` (the best one), ``frames``,
+    (the last evaluation), ``best_mean`` / ``best_std`` (the best one on the protocol's own
+    starts: a figure to read, not to report), ``selected_mean`` / ``selected_std`` /
+    ``selected_frames`` (with a ``validation_seed`` setting: the protocol's return of the
+    checkpoint chosen on the validation starts, ``best.pt``; None otherwise), ``frames``,
     ``wall_s`` (this trial's seconds, summed over restarts), ``updates_per_s`` and
     ``run_dir``. Exceptions propagate (see :func:`run_benchmark`).
     """
@@ -119,11 +122,15 @@ def _train(trial: Trial, folder: Path) -> dict[str, Any]:
     summary = trainer.train()
     evals = summary["evaluations"]
     best = max(evals, key=lambda e: e["mean"])
+    chosen = summary["best"] or {}
     return {
         "final_mean": summary["final_return_mean"],
         "final_std": summary["final_return_std"],
         "best_mean": best["mean"],
         "best_std": best["std"],
+        "selected_mean": chosen.get("mean"),
+        "selected_std": chosen.get("std"),
+        "selected_frames": chosen.get("frames"),
         "frames": summary["frames"],
         "updates_per_s": summary["updates"] / max(summary["elapsed_s"], 1e-9),
         "previous_s": previous,
