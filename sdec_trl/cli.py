@@ -19,6 +19,8 @@ import argparse
 import dataclasses
 import sys
 import time
+import types
+import typing
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -30,9 +32,6 @@ __all__ = ["build_parser", "main"]
 
 # flags with a name of their own (the rest are --field-name of the config dataclass)
 _ALIASES = {"total_steps": "--steps", "warmup_steps": "--warmup", "updates_per_step": "--utd"}
-_OPTIONAL_INT = {"num_landmarks", "threads", "validation_seed"}
-_OPTIONAL_FLOAT = {"target_entropy", "failure_reward"}
-_OPTIONAL_FLOATS = {"bandwidth_scales", "landmark_low", "landmark_high", "cost_obs_weights"}
 
 
 def _algorithms() -> dict:
@@ -56,23 +55,24 @@ def _add_config_arguments(parser: argparse.ArgumentParser, config_classes) -> No
                 continue
             seen.add(f.name)
             flag = _ALIASES.get(f.name, "--" + f.name.replace("_", "-"))
-            default = f.default if f.default is not dataclasses.MISSING else None
-            kwargs = {"dest": f.name, "default": argparse.SUPPRESS}
-            if isinstance(default, bool):
-                kwargs["action"] = argparse.BooleanOptionalAction
-            elif isinstance(default, tuple):
-                kwargs.update(nargs="+", type=int)
-            elif f.name in _OPTIONAL_INT:
-                kwargs["type"] = int
-            elif f.name in _OPTIONAL_FLOAT:
-                kwargs["type"] = float
-            elif f.name in _OPTIONAL_FLOATS:
-                kwargs.update(nargs="+", type=float)
-            else:
-                kwargs["type"] = type(default)
+            kwargs = {"dest": f.name, "default": argparse.SUPPRESS, **_flag_type(cls, f.name)}
             doc = docs.get(f.name, "").replace("%", "%%")
             kwargs["help"] = f"{doc} (default: {_defaults_help(f.name, config_classes)})"
             parser.add_argument(flag, **kwargs)
+
+
+def _flag_type(cls, name: str) -> dict:
+    """argparse's ``type`` / ``nargs`` / ``action`` for a config field, from its annotation:
+    ``bool`` a ``--x / --no-x`` pair, ``tuple[T, ...]`` one or more ``T``, ``T | None`` a
+    ``T`` (None is the field's default, not something to type)."""
+    hint = typing.get_type_hints(cls)[name]
+    if isinstance(hint, types.UnionType):
+        (hint,) = (a for a in typing.get_args(hint) if a is not type(None))
+    if hint is bool:
+        return {"action": argparse.BooleanOptionalAction}
+    if typing.get_origin(hint) is tuple:
+        return {"nargs": "+", "type": typing.get_args(hint)[0]}
+    return {"type": hint}
 
 
 def _defaults_help(name: str, config_classes) -> str:
