@@ -115,7 +115,9 @@ def write_table(records: list[dict[str, Any]], trials: list[Trial], path: str | 
         "",
         f"Each cell: the final evaluation ({', '.join(map(str, episodes))} fixed-seed episodes, "
         f"deterministic policy) as mean +- std over episodes, averaged over training seeds "
-        f"{seeds} (controllers are deterministic: one run). 'paper:' is the paper's Table I; "
+        f"{seeds} (controllers are deterministic: one run); a cell marked 'chosen on "
+        "validation starts' evaluates each run's best.pt, the checkpoint with the best return "
+        "on its validation_seed's starts, instead of the last one. 'paper:' is the paper's Table I; "
         "the dynamic-programming row is the optimum on the same starts (2-D-state systems); "
         "n/a: the method does not apply to the system.",
     ]
