@@ -23,6 +23,8 @@ THRUST_SCALE = 0.075
 DT = 0.008
 HOVER_HEIGHT = 0.5
 HOVER_ACTION = (MASS * GRAVITY / 2 - THRUST_SCALE) / THRUST_SCALE  # T1 = T2 = m g / 2
+#: the hover: ``[px, px_dot, pz, pz_dot, theta, theta_dot]``
+HOVER_STATE = (0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0)
 
 
 def thrusts(action):
@@ -54,7 +56,7 @@ def observe(state):
 
 def sample_initial_state(batch_size, generator):
     dev = generator.device
-    base = torch.tensor([0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0], device=dev)
+    base = torch.tensor(HOVER_STATE, device=dev)
     scale = torch.tensor([0.1, 0.01, 0.1, 0.01, 0.1, 0.01], device=dev)
     return base + torch.rand(batch_size, 6, generator=generator, device=dev) * scale
 
@@ -90,7 +92,7 @@ def failed_near(state):
 
 def regularising_cost(state, action):
     """``e^T Q e + R |a - a*|^2`` about the hover, with the weights above."""
-    error = state - state.new_tensor([0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0])
+    error = state - state.new_tensor(HOVER_STATE)
     error = torch.cat([error[..., :4], wrap_angle(error[..., 4:5]), error[..., 5:]], -1)
     cost = (error * error * state.new_tensor(REGULARISING_STATE_COST)).sum(-1)
     return cost + REGULARISING_ACTION_COST * ((action - HOVER_ACTION) ** 2).sum(-1)
@@ -160,7 +162,7 @@ def make_quadrotor2d(
         termination_reward=failure_reward,
         observation_low=[-2.0, -5.0, -3.0, -5.0, -1.0, -1.0, -10.0],
         observation_high=[2.0, 5.0, 3.0, 5.0, 1.0, 1.0, 10.0],
-        target_state=[0.0, 0.0, HOVER_HEIGHT, 0.0, 0.0, 0.0],
+        target_state=list(HOVER_STATE),
         target_action=[HOVER_ACTION, HOVER_ACTION],
         angle_coordinates=[4],
     )
