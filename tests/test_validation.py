@@ -98,6 +98,12 @@ def test_cli_eval_best(tmp_path, capsys):
     assert main(["eval", str(run), "--best", "--checkpoint", str(run / "checkpoint.pt")]) == 2
     assert "give --best or --checkpoint, not both" in capsys.readouterr().err
     other = tmp_path / "validated"
-    SACTrainer(tiny(total_steps=400, validation_seed=5), other, progress=False).train()
+    small = "--steps 400 --warmup 200 --num-envs 4 --steps-per-round 25 --eval-every 400"
+    small += " --eval-episodes 4 --num-features 32 --batch-size 32 --threads 1 --no-compile"
+    argv = ["train", "--system", "pendulum", "--out", str(other), "--no-progress"]
+    assert main(argv + small.split() + ["--validation-seed", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "best validation return" in out and "(seed 5) at 400 frames" in out
+    assert f"sdec-trl eval {other} --best" in out
     assert main(["eval", str(other), "--best", "--episodes", "2", "--threads", "1"]) == 0
     assert "return" in capsys.readouterr().out
