@@ -22,6 +22,14 @@ from sdec_trl.training.registry import get_algorithm
 
 __all__ = ["RECIPES", "make_config", "recipe", "recipes_help"]
 
+#: the drone's training problem for the spectral critics (findings 17 and 18)
+_DRONE_COSTED = {
+    "terminate": True,
+    "failure_reward": -300.0,
+    "training_cost": 300.0,
+    "failure_region": "near",
+}
+
 #: ``algo -> system -> feature kind (or "*") -> settings``.
 RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "sac": {
@@ -52,30 +60,19 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
                 "value_cap": True,
             },
         },
-        # random features: a regularising cost in the training reward (300 times the LQR's
-        # extra weights: velocities, attitude, rate, thrust about the hover) and the "near"
-        # failure region priced at -300. The drone's reward has no curvature in the action,
-        # so near the hover no fitted critic ranks the actions (finding 17); with the cost,
-        # 512 features (batch 256) reach -8.6 and -45.8 at 20k steps on validation starts
+        # random features and Nystrom: a regularising cost in the training reward (300 times
+        # the LQR's extra weights: velocities, attitude, rate, thrust about the hover) and the
+        # "near" failure region priced at -300. The drone's reward has no curvature in the
+        # action, so near the hover no fitted critic ranks the actions (finding 17); with the
+        # cost, 512 features (batch 256) reach -8.6 and -45.8 at 20k steps on validation starts
         # (--eval-seed 7, seeds 1, 2), against -500 to -2000 without it and -400 to -800 for
         # the authors' settings (4096 features, batch 1024, reward x10), which ran at 14
-        # updates/s. Nystrom: the authors' settings, but the default 512 features (=
-        # landmarks), chosen for cost and not measured for learning (4096 landmarks: under 1
-        # update/s on one thread); with the random features' cost and region it reaches -24
-        # at 10k steps, then comes apart (-90, -2485 at 20k; finding 17)
+        # updates/s. Nystrom with the same settings reaches -24 and -28 (its checkpoints chosen
+        # on validation starts, finding 18; its last ones come apart: -90, -2485 at 20k),
+        # against -1724 / -2721 with the authors' settings at 10k (one seed, the protocol)
         "quadrotor2d": {
-            "rff": {
-                "terminate": True,
-                "failure_reward": -300.0,
-                "training_cost": 300.0,
-                "failure_region": "near",
-            },
-            "nystrom": {
-                "batch_size": 1024,
-                "warmup_steps": 5000,
-                "reward_scale": 10.0,
-                "terminate": True,
-            },
+            "rff": dict(_DRONE_COSTED),
+            "nystrom": dict(_DRONE_COSTED),
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
             # -100 the validation starts (--eval-seed 7) give -7.4 and -25.1 at 40k steps (seeds
