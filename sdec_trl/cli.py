@@ -127,7 +127,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print(
             f"best validation return {best['validation_mean']:.2f} (seed "
             f"{config.validation_seed}) at {best['frames']} frames, whose evaluation return is "
-            f"{best['mean']:.2f} +- {best['std']:.2f}: {Path(out) / 'best.pt'} (sdec-trl eval "
+            f"{best['mean']:.2f} +- {best['std']:.2f}: {trainer.run.best_path} (sdec-trl eval "
             f"{out} --best)"
         )
     return 0
@@ -162,7 +162,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         if args.best:
             if checkpoint is not None:
                 raise ValueError("give --best or --checkpoint, not both.")
-            checkpoint = Path(args.run_dir) / "best.pt"
+            from sdec_trl.training.run import RunDirectory
+
+            checkpoint = RunDirectory(args.run_dir).best_path
             if not checkpoint.exists():
                 raise ValueError(
                     f"{args.run_dir} has no best.pt: it is written by runs trained with "

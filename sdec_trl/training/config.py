@@ -61,8 +61,8 @@ class TrainConfig:
             checkpoint with the best validation return so far is kept as ``best.pt`` beside
             the latest one: the policy a user deploys is chosen on starts of its own, never
             on the protocol's, which then reports it without bias. It must differ from
-            ``eval_seed``. SAC's evaluations swing between checkpoints (a pendubot seed that
-            swings up at 50k steps and falls at 60k: benchmarks/RESULTS.md, finding 18).
+            ``eval_seed``. SAC's evaluations swing between checkpoints (a pendubot seed at -9.0
+            after 12.6k steps and -141 after 30k: benchmarks/RESULTS.md, finding 18).
         checkpoint_every: frames between two checkpoints (0: at every evaluation only).
         terminate: use the system's optional training-time failure termination.
         failure_reward: with ``terminate``, the reward of a failed step, which ends the episode
