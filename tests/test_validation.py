@@ -60,6 +60,14 @@ def test_without_a_validation_seed_nothing_is_chosen(tmp_path):
     assert read_scalar(tmp_path / "run", "eval/validation_mean") == []
 
 
+def test_a_non_finite_first_validation_does_not_block_the_later_ones(tmp_path):
+    trainer = SACTrainer(tiny(total_steps=800, validation_seed=5), tmp_path / "run", progress=False)
+    _scripted(trainer, [float("nan"), -3.0])
+    summary = trainer.train()
+    assert summary["best"]["frames"] == 800 and summary["best"]["validation_mean"] == -3.0
+    assert (tmp_path / "run" / "best.pt").exists()
+
+
 def test_a_resumed_run_keeps_choosing_against_the_earlier_evaluations(tmp_path):
     first = SACTrainer(tiny(total_steps=800, validation_seed=5), tmp_path / "run", progress=False)
     _scripted(first, [-1.0, -2.0])

@@ -284,7 +284,7 @@ class Trainer:
     def best_evaluation(self) -> dict[str, float] | None:
         """The evaluation record with the best validation return (None without
         ``validation_seed``, or before the first evaluation); ``best.pt`` holds its state."""
-        scored = [e for e in self.evaluations if "validation_mean" in e]
+        scored = [e for e in self.evaluations if math.isfinite(e.get("validation_mean", math.nan))]
         return max(scored, key=lambda e: e["validation_mean"]) if scored else None
 
     def _evaluate_and_log(self) -> EvaluationResult:
@@ -303,7 +303,8 @@ class Trainer:
         }
         if validation is not None:
             best = self.best_evaluation()
-            # ties keep the earlier policy; a non-finite validation return never wins
+            # ties keep the earlier policy; a non-finite validation return never wins (and
+            # best_evaluation skips it, so one does not block the later ones either)
             self._best_pending = math.isfinite(validation.mean) and (
                 best is None or validation.mean > best["validation_mean"]
             )
