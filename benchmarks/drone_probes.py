@@ -1,0 +1,146 @@
+"""Training-time probes of the drone's random-feature recipe (finding 19 of benchmarks/RESULTS.md).
+
+Each probe trains the drone's SDEC-SAC recipe (``sdec-trl train --system quadrotor2d
+--features rff``: 512 random features, batch 256, termination in the "near" region priced at
+-300, training cost 300) with one change, on seeds of our own, evaluating every 2,500 steps on
+the starts of ``--eval-seed`` (7) and choosing on those of ``--validation-seed`` (8), as the
+screening runs of finding 18 did, so the rows compare with them to the digit where the change
+has not acted yet:
+
+- ``--lr-floor F``: the actor's and the critic's learning rates decay linearly from the recipe's
+  to ``F`` times it over the budget (the optimizer's groups set before each round; the fused
+  step reads them as inputs);
+- ``--anneal-to C``: the training cost ``c`` falls geometrically from 300 to ``C`` over the
+  second half of the budget (``--anneal-start``), with every replay sample's reward recomputed
+  from its ``(state, action)`` at the current ``c`` (failed steps keep the failure reward), so
+  the buffer never mixes two costs;
+- ``--action-only W``: the training cost's action part ``W |a - a*|^2`` (the recipe's is 0.3),
+  its state part at the library LQR's own weights (``c = 1``) instead of 300 times them.
+
+    python benchmarks/drone_probes.py --lr-floor 0.1 --seeds 1 2
+    python benchmarks/drone_probes.py --anneal-to 30 --seeds 1 2
+    python benchmarks/drone_probes.py --action-only 0.3 --seeds 1 2
+
+Prints, per seed, the evaluation returns (evaluation starts / validation starts) and the
+checkpoint the validation starts choose. One process per seed would be faster; this runs them
+one after the other on one thread each (run two commands side by side on two cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import tempfile
+
+import torch
+
+import sdec_trl.systems.quadrotor2d as q
+from sdec_trl.training.recipes import make_config
+from sdec_trl.training.sac import SACTrainer
+
+RECIPE_COST = 300.0
+
+
+def _reward(state, action, state_c: float, action_w: float):
+    """The drone's reward minus ``state_c`` times the LQR's state weights and ``action_w |a - a*|^2``."""
+    error = state - state.new_tensor(q.HOVER_STATE)
+    error = torch.cat([error[..., :4], q.wrap_angle(error[..., 4:5]), error[..., 5:]], -1)
+    cost = state_c * (error * error * state.new_tensor(q.REGULARISING_STATE_COST)).sum(-1)
+    cost = cost + action_w * ((action - q.HOVER_ACTION) ** 2).sum(-1)
+    return q.reward(state, action) - cost
+
+
+class ProbeTrainer(SACTrainer):
+    """The SAC trainer with the probe's change (learning-rate floor, cost annealing, cost split)."""
+
+    lr_floor: float | None = None
+    anneal_to: float | None = None
+    anneal_start: float = 0.5
+    action_only: float | None = None
+
+    def build(self) -> None:
+        if self.action_only is not None:
+            # the training system's reward: the split cost (the evaluation system is untouched)
+            self.train_system._reward = functools.partial(
+                _reward, state_c=1.0, action_w=self.action_only
+            )
+        super().build()
+        if self.anneal_to is not None:
+            sample = self.replay_buffer.sample
+
+            def relabelled(*args, **kwargs):
+                td = sample(*args, **kwargs)
+                c = self.current_cost()
+                s, a = td.get("state"), td.get("action").clamp(-1.0, 1.0)
+                r = q.reward(s, a) - c * q.regularising_cost(s, a)
+                old = td.get(("next", "reward"))
+                failed = td.get(("next", "terminated")).reshape(old.shape)
+                td.set(("next", "reward"), torch.where(failed, old, r.reshape(old.shape)))
+                return td
+
+            self.replay_buffer.sample = relabelled
+
+    def current_cost(self) -> float:
+        frac = (self.frames / self.config.total_steps - self.anneal_start) / (1 - self.anneal_start)
+        return RECIPE_COST * (self.anneal_to / RECIPE_COST) ** min(1.0, max(0.0, frac))
+
+    def train_round(self):
+        if self.lr_floor is not None:
+            scale = 1.0 - (1.0 - self.lr_floor) * min(1.0, self.frames / self.config.total_steps)
+            groups = self.optimizer.param_groups  # actor, critic, temperature (sac.py)
+            groups[0]["lr"] = self.config.actor_lr * scale
+            groups[1]["lr"] = self.config.critic_lr * scale
+        return super().train_round()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    change = parser.add_mutually_exclusive_group(required=True)
+    change.add_argument("--lr-floor", type=float)
+    change.add_argument("--anneal-to", type=float)
+    change.add_argument("--action-only", type=float)
+    parser.add_argument("--anneal-start", type=float, default=0.5)
+    parser.add_argument("--sigma", type=float, default=1.0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--eval-seed", type=int, default=7)
+    parser.add_argument("--validation-seed", type=int, default=8)
+    parser.add_argument(
+        "--out", default=None, help="parent folder of the run folders (a temporary one)"
+    )
+    args = parser.parse_args()
+    trainer = type(
+        "Probe",
+        (ProbeTrainer,),
+        {
+            "lr_floor": args.lr_floor,
+            "anneal_to": args.anneal_to,
+            "anneal_start": args.anneal_start,
+            "action_only": args.action_only,
+        },
+    )
+    out = args.out or tempfile.mkdtemp(prefix="drone_probes_")
+    for seed in args.seeds:
+        config = make_config(
+            "sac",
+            system="quadrotor2d",
+            sigma=args.sigma,
+            features="rff",
+            total_steps=args.steps,
+            eval_every=2500,
+            seed=seed,
+            eval_seed=args.eval_seed,
+            validation_seed=args.validation_seed,
+            threads=1,
+        )
+        run = trainer(config, f"{out}/seed{seed}", progress=False, overwrite=True)
+        run.train()
+        rows = ", ".join(f"{e['mean']:.2f} / {e['validation_mean']:.2f}" for e in run.evaluations)
+        best = run.best_evaluation()
+        print(
+            f"seed {seed}: {rows}; chosen {best['mean']:.2f} ({best['frames']} frames)", flush=True
+        )
+
+
+if __name__ == "__main__":
+    main()
