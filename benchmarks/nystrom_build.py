@@ -1,15 +1,20 @@
-"""Nystrom build: the checked randomized eigensolver against the fixed two-pass one, side by side.
+"""Nystrom build: the randomized eigensolver's variants side by side, with the machine's GEMM.
 
 For each case (a system's landmark box, ``n`` landmarks, ``m`` features) it builds the float64
-Gram matrix once and times, interleaved over ``--repeats`` rounds, the previous default (two
-passes of subspace iteration, unchecked: ``power_iterations=2``) and the default now (passes
-until the Ritz residuals are within ``tol * lambda_k``, falling back to ``eigh`` where the
-spectrum decays too slowly), and prints for each the largest Ritz residual over ``lambda_k``
-and, with ``--exact``, the largest eigenvalue error against ``torch.linalg.eigh`` (slow at
-``n = 8192``: minutes) and what each solver changes in the Nystrom kernel
-``k^(z, z') = k(z, X) U L^-1 U^T k(X, z')`` against the exact eigenpairs' on 1,000 x 1,000
-points drawn in the box, beside the exact truncation's own error ``|k - k^|``. The last column is the whole ``NystromFeatures(...)`` build with its
-defaults (landmarks, Gram matrix, eigenpairs, projection), the figure issue 15 item 3 sets.
+Gram matrix once and times, interleaved over ``--repeats`` rounds: two passes of subspace
+iteration from a Gaussian sketch, unchecked (``power_iterations=2``, the default before
+2026-12-17); the checked iteration from a Gaussian sketch (passes until the Ritz residuals are
+within ``tol * lambda_k``, falling back to ``eigh`` where the spectrum decays too slowly; the
+default of 2026-12-17); and the checked iteration from columns of the Gram matrix
+(``sketch="columns"``, the default now: no sketch product). For each it prints the largest Ritz
+residual over ``lambda_k`` and, with ``--exact``, the largest eigenvalue error against
+``torch.linalg.eigh`` (slow at ``n = 8192``: minutes) and what each solver changes in the
+Nystrom kernel ``k^(z, z') = k(z, X) U L^-1 U^T k(X, z')`` against the exact eigenpairs' on
+1,000 x 1,000 points drawn in the box, beside the exact truncation's own error ``|k - k^|``.
+The last columns are the whole ``NystromFeatures(...)`` build with its defaults (landmarks,
+Gram matrix, eigenpairs, projection), the figure issue 15 item 3 sets, and the same build in
+units of one float64 product ``[n, n] x [n, m + m / 2]`` timed in the same round (the
+solver's unit of work; the machine's speed drifts from day to day, that ratio does not).
 
     python benchmarks/nystrom_build.py [--threads 2] [--repeats 3] [--exact]
 """
@@ -27,10 +32,21 @@ from sdec_trl.transforms import NystromFeatures
 from sdec_trl.transforms.kernels import top_eigenpairs
 
 CASES = [("pendulum", 8192, 512), ("pendulum", 8192, 2048), ("quadrotor2d", 4096, 512)]
+SOLVERS = {
+    "2 passes": dict(method="randomized", power_iterations=2, sketch="gaussian"),
+    "checked, gaussian": dict(floor=1e-7, sketch="gaussian"),
+    "checked, columns": dict(floor=1e-7, sketch="columns"),
+}
 
 
-def _residual(gram, vals, vecs) -> float:
-    return float((gram @ vecs - vecs * vals).norm(dim=0).max() / vals[-1].abs())
+def _residual(gram, vals, vecs, floor: float = 1e-7) -> float:
+    """The largest Ritz residual over ``max(lambda_m, floor * lambda_1)``, the solver's own test."""
+    scale = torch.maximum(vals[-1].abs(), floor * vals[0].abs())
+    return float((gram @ vecs - vecs * vals).norm(dim=0).max() / scale)
+
+
+def _median(values) -> float:
+    return torch.tensor(values).median().item()
 
 
 def main() -> None:
@@ -41,12 +57,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# {args.threads} thread(s), torch {torch.__version__}; median seconds of "
-          f"{args.repeats} interleaved rounds; residual = max_i |A u_i - l_i u_i| / l_m")  # fmt: skip
-    head = (
-        f"{'system':12s} {'n':>5s} {'m':>5s}  {'2 passes (s)':>12s} {'resid':>8s} {'err':>8s}"
-        f"  {'checked (s)':>11s} {'resid':>8s} {'err':>8s}  {'ratio':>6s}  {'build (s)':>9s}"
-    )
-    print(head)
+          f"{args.repeats} interleaved rounds; resid = max_i |A u_i - l_i u_i| / max(l_m, 1e-7 l_1); "
+          "GEMM = one float64 [n, n] x [n, 3m/2] product")  # fmt: skip
     for name, n, m in CASES:
         system = make_system(name)
         with warnings.catch_warnings():
@@ -54,20 +66,16 @@ def main() -> None:
             feats = NystromFeatures(system, m, num_landmarks=n, seed=0)
             x = feats.landmarks.double()
             gram = feats.gram(x, x)
-            solvers = {
-                "fixed": lambda g, m=m: top_eigenpairs(
-                    g, m, method="randomized", power_iterations=2, generator=g_seed()
-                ),
-                "checked": lambda g, m=m: top_eigenpairs(
-                    g, m, floor=1e-7, generator=g_seed()
-                ),
-            }  # fmt: skip
-            times = {k: [] for k in solvers}
-            builds, out = [], {}
+            block = torch.randn(n, m + m // 2, dtype=torch.float64)
+            times = {k: [] for k in SOLVERS}
+            builds, gemms, out = [], [], {}
             for _ in range(args.repeats):
-                for key, solve in solvers.items():
+                t0 = time.perf_counter()
+                gram @ block
+                gemms.append(time.perf_counter() - t0)
+                for key, options in SOLVERS.items():
                     t0 = time.perf_counter()
-                    out[key] = solve(gram)
+                    out[key] = top_eigenpairs(gram, m, generator=g_seed(), **options)
                     times[key].append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 NystromFeatures(system, m, num_landmarks=n, seed=0)
@@ -77,25 +85,20 @@ def main() -> None:
                 exact_pairs = top_eigenpairs(gram, m, method="exact")
                 exact = exact_pairs[0]
                 kernel = _kernel_changes(feats, system, x, exact_pairs, out)
-        cells = []
-        for key in solvers:
+        gemm, build = _median(gemms), _median(builds)
+        print(f"{name} n = {n}, m = {m}: GEMM {gemm:.2f} s ({2 * n * n * block.shape[1] / gemm / 1e9:.0f} "
+              f"GFLOP/s); whole build now {build:.2f} s = {build / gemm:.1f} GEMMs")  # fmt: skip
+        for key in SOLVERS:
             vals, vecs = out[key]
-            err = (
-                f"{float(((vals - exact).abs() / exact[0]).max()):8.1e}" if exact is not None else f"{'':>8s}"
-            )  # fmt: skip
-            cells.append(
-                (torch.tensor(times[key]).median().item(), _residual(gram, vals, vecs), err)
-            )
-        (tf, rf, ef), (tc, rc, ec) = cells
-        build = torch.tensor(builds).median().item()
-        print(
-            f"{name:12s} {n:5d} {m:5d}  {tf:12.2f} {rf:8.1e} {ef}  {tc:11.2f} {rc:8.1e} {ec}"
-            f"  {tf / tc:5.2f}x  {build:9.2f}"
-        )
+            err = ""
+            if exact is not None:
+                err = f", eigenvalue err {float(((vals - exact).abs() / exact[0]).max()):.1e}"
+                err += f", kernel change {kernel[key]:.1e}"
+            t = _median(times[key])
+            print(f"  {key:18s} {t:6.2f} s = {t / gemm:4.1f} GEMMs, resid "
+                  f"{_residual(gram, vals, vecs):.1e}{err}")  # fmt: skip
         if args.exact:
-            print(f"{'':12s} kernel: exact truncation's error {kernel['truncation']:.1e}; change "
-                  f"against the exact eigenpairs' kernel: 2 passes {kernel['fixed']:.1e}, "
-                  f"checked {kernel['checked']:.1e}")  # fmt: skip
+            print(f"  (the exact truncation's own kernel error {kernel['truncation']:.1e})")
     print("(err: max_i |l_i - l_i(eigh)| / l_1; the checked solver's tol is 0.01, floor 1e-7)")
 
 

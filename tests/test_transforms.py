@@ -275,17 +275,23 @@ def test_randomized_eigensolver_matches_exact():
     x = torch.rand(1500, 3, generator=gen, dtype=torch.float64) * 4 - 2
     gram = gaussian_kernel(x, x, 1.0)
     vals, vecs = top_eigenpairs(gram, 100, method="exact")
-    # the residual test: every Ritz residual within 1 % of lambda_k, so each Ritz value
-    # within that of an eigenvalue; here lambda_100 / lambda_1 ~ 1e-3
-    r_vals, r_vecs = top_eigenpairs(gram, 100, method="randomized", generator=gen)
-    residual = (gram @ r_vecs - r_vecs * r_vals).norm(dim=0)
-    assert residual.max() <= 0.01 * r_vals[-1]
-    assert ((r_vals - vals).abs() / vals).max() < 1e-3
-    torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-6, atol=0)
-    # both give Nystrom approximations of the same quality
     exact_err = (gram - (vecs * vals) @ vecs.T).norm()
-    rand_err = (gram - (r_vecs * r_vals) @ r_vecs.T).norm()
-    assert rand_err < 1.001 * exact_err
+    # the residual test: every Ritz residual within 1 % of lambda_k, so each Ritz value
+    # within that of an eigenvalue; here lambda_100 / lambda_1 ~ 1e-3. From either start:
+    # columns of the matrix (the default) or a Gaussian sketch
+    for sketch in (None, "columns", "gaussian"):
+        r_vals, r_vecs = top_eigenpairs(
+            gram, 100, method="randomized", sketch=sketch, generator=gen
+        )
+        residual = (gram @ r_vecs - r_vecs * r_vals).norm(dim=0)
+        assert residual.max() <= 0.01 * r_vals[-1]
+        assert ((r_vals - vals).abs() / vals).max() < 1e-3
+        torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-6, atol=0)
+        # both give Nystrom approximations of the same quality
+        rand_err = (gram - (r_vecs * r_vals) @ r_vecs.T).norm()
+        assert rand_err < 1.001 * exact_err
+    with pytest.raises(ValueError, match="sketch must be 'columns', 'gaussian' or None"):
+        top_eigenpairs(gram, 100, method="exact", sketch="sobol")
     # a fixed number of passes, unchecked: two passes resolve the leading half to 1e-7
     f_vals, _ = top_eigenpairs(gram, 100, method="randomized", power_iterations=2, generator=gen)
     torch.testing.assert_close(f_vals[:50], vals[:50], rtol=1e-7, atol=0)
