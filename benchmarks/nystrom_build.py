@@ -3,18 +3,17 @@
 For each case (a system's landmark box, ``n`` landmarks, ``m`` features) it builds the float64
 Gram matrix once and times, interleaved over ``--repeats`` rounds: two passes of subspace
 iteration from a Gaussian sketch, unchecked (``power_iterations=2``, the default before
-2026-12-17); the checked iteration from a Gaussian sketch (passes until the Ritz residuals are
-within ``tol * lambda_k``, falling back to ``eigh`` where the spectrum decays too slowly; the
-default of 2026-12-17); and the checked iteration from columns of the Gram matrix
-(``sketch="columns"``, the default now: no sketch product). For each it prints the largest Ritz
-residual over ``lambda_k`` and, with ``--exact``, the largest eigenvalue error against
-``torch.linalg.eigh`` (slow at ``n = 8192``: minutes) and what each solver changes in the
-Nystrom kernel ``k^(z, z') = k(z, X) U L^-1 U^T k(X, z')`` against the exact eigenpairs' on
-1,000 x 1,000 points drawn in the box, beside the exact truncation's own error ``|k - k^|``.
-The last columns are the whole ``NystromFeatures(...)`` build with its defaults (landmarks,
-Gram matrix, eigenpairs, projection), the figure issue 15 item 3 sets, and the same build in
-units of one float64 product ``[n, n] x [n, m + m / 2]`` timed in the same round (the
-solver's unit of work; the machine's speed drifts from day to day, that ratio does not).
+2026-12-17), and the checked iteration, the default now (passes until the Ritz residuals are
+within ``tol * lambda_k``, falling back to ``eigh`` where the spectrum decays too slowly). For
+each it prints the largest Ritz residual over ``max(lambda_k, 1e-7 lambda_1)`` (the solver's own
+test) and, with ``--exact``, the largest eigenvalue error against ``torch.linalg.eigh`` (slow at
+``n = 8192``: minutes) and what each solver changes in the Nystrom kernel ``k^(z, z') = k(z, X)
+U L^-1 U^T k(X, z')`` against the exact eigenpairs' on 1,000 x 1,000 points drawn in the box,
+beside the exact truncation's own error ``|k - k^|``. The last figures are the whole
+``NystromFeatures(...)`` build with its defaults (landmarks, Gram matrix, eigenpairs,
+projection), the figure issue 15 item 3 sets, and every time in units of one float64 product
+``[n, n] x [n, m + m / 2]`` timed in the same round (the solver's unit of work; the machine's
+speed drifts from day to day, that ratio does not).
 
     python benchmarks/nystrom_build.py [--threads 2] [--repeats 3] [--exact]
 """
@@ -33,9 +32,8 @@ from sdec_trl.transforms.kernels import top_eigenpairs
 
 CASES = [("pendulum", 8192, 512), ("pendulum", 8192, 2048), ("quadrotor2d", 4096, 512)]
 SOLVERS = {
-    "2 passes": dict(method="randomized", power_iterations=2, sketch="gaussian"),
-    "checked, gaussian": dict(floor=1e-7, sketch="gaussian"),
-    "checked, columns": dict(floor=1e-7, sketch="columns"),
+    "2 passes": dict(method="randomized", power_iterations=2),
+    "checked": dict(floor=1e-7),
 }
 
 

@@ -277,24 +277,33 @@ def test_randomized_eigensolver_matches_exact():
     vals, vecs = top_eigenpairs(gram, 100, method="exact")
     exact_err = (gram - (vecs * vals) @ vecs.T).norm()
     # the residual test: every Ritz residual within 1 % of lambda_k, so each Ritz value
-    # within that of an eigenvalue; here lambda_100 / lambda_1 ~ 1e-3. From either start:
-    # columns of the matrix (the default) or a Gaussian sketch
-    for sketch in (None, "columns", "gaussian"):
-        r_vals, r_vecs = top_eigenpairs(
-            gram, 100, method="randomized", sketch=sketch, generator=gen
-        )
-        residual = (gram @ r_vecs - r_vecs * r_vals).norm(dim=0)
-        assert residual.max() <= 0.01 * r_vals[-1]
-        assert ((r_vals - vals).abs() / vals).max() < 1e-3
-        torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-6, atol=0)
-        # both give Nystrom approximations of the same quality
-        rand_err = (gram - (r_vecs * r_vals) @ r_vecs.T).norm()
-        assert rand_err < 1.001 * exact_err
-    with pytest.raises(ValueError, match="sketch must be 'columns', 'gaussian' or None"):
-        top_eigenpairs(gram, 100, method="exact", sketch="sobol")
+    # within that of an eigenvalue; here lambda_100 / lambda_1 ~ 1e-3
+    r_vals, r_vecs = top_eigenpairs(gram, 100, method="randomized", generator=gen)
+    residual = (gram @ r_vecs - r_vecs * r_vals).norm(dim=0)
+    assert residual.max() <= 0.01 * r_vals[-1]
+    assert ((r_vals - vals).abs() / vals).max() < 1e-3
+    torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-6, atol=0)
+    # both give Nystrom approximations of the same quality
+    rand_err = (gram - (r_vecs * r_vals) @ r_vecs.T).norm()
+    assert rand_err < 1.001 * exact_err
     # a fixed number of passes, unchecked: two passes resolve the leading half to 1e-7
     f_vals, _ = top_eigenpairs(gram, 100, method="randomized", power_iterations=2, generator=gen)
     torch.testing.assert_close(f_vals[:50], vals[:50], rtol=1e-7, atol=0)
+
+
+def test_the_randomized_solver_finds_the_leading_eigenvectors_of_a_diagonal_matrix():
+    # any set of a diagonal matrix's columns spans an invariant subspace on which the residual
+    # test passes exactly: a start from columns of the matrix would return wrong eigenpairs
+    # (benchmarks/RESULTS.md, issue 15 item 3); the Gaussian sketch puts every eigenvector in
+    # the start (fast decay: no fallback)
+    n, k = 2100, 20
+    spectrum = 0.7 ** torch.arange(n, dtype=torch.float64)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
+    matrix = torch.diag(spectrum[perm])
+    gen = torch.Generator().manual_seed(1)
+    vals, vecs = top_eigenpairs(matrix, k, method="randomized", generator=gen)
+    torch.testing.assert_close(vals, spectrum[:k], rtol=1e-6, atol=0)
+    assert (matrix @ vecs - vecs * vals).norm(dim=0).max() <= 0.01 * vals[-1]
 
 
 def test_a_slowly_decaying_spectrum_falls_back_to_the_exact_solver():

@@ -196,7 +196,6 @@ def top_eigenpairs(
     tol: float = 0.01,
     floor: float = 0.0,
     max_power_iterations: int = 4,
-    sketch: str | None = None,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The ``k`` largest eigenpairs of a symmetric PSD matrix, in decreasing order.
@@ -220,17 +219,6 @@ def top_eigenpairs(
     unchecked. ``"auto"`` picks ``"exact"`` for ``n <= 2048`` or when ``k + p`` exceeds
     ``n / 2``, else the checked ``"randomized"``.
 
-    The iteration starts from the range of ``A Omega``. ``sketch="gaussian"`` draws ``Omega``
-    Gaussian ``[n, k + p]`` (Halko et al.'s analysis assumes it) and costs one more product
-    ``O(n^2 (k + p))``; ``sketch="columns"`` takes ``k + p`` distinct columns of ``A`` drawn
-    uniformly (``Omega`` a column selection, the range of a Nystrom approximation of ``A``
-    itself), which costs no product: a worse start, about one more pass for the residual test,
-    but one product fewer in all (on an 8,192-landmark pendulum box with ``k = 512``: Gaussian,
-    the sketch and two checked passes; columns, two checked passes; benchmarks/RESULTS.md,
-    issue 15 item 3). The residual test is what makes any start safe, so the default
-    (``None``) is ``"columns"`` for the checked iteration and ``"gaussian"`` for a fixed,
-    unchecked ``power_iterations``.
-
     Args:
         matrix: ``[n, n]`` symmetric positive semi-definite (float64 recommended).
         k: number of eigenpairs, ``1 <= k <= n``.
@@ -242,7 +230,6 @@ def top_eigenpairs(
         floor: ``lambda_k`` counts as at least ``floor * lambda_1`` in the residual test
             (randomized only); 0 by default.
         max_power_iterations: passes the residual test may take (randomized only).
-        sketch: ``"columns"``, ``"gaussian"`` or ``None`` (see above; randomized only).
         generator: the random generator of the sketch (randomized only).
 
     Returns:
@@ -268,8 +255,6 @@ def top_eigenpairs(
     check_real("tol", tol, low=0.0, low_open=True)
     check_real("floor", floor, low=0.0, high=1.0, high_open=True)
     check_int("max_power_iterations", max_power_iterations, 0)
-    if sketch not in (None, "columns", "gaussian"):
-        raise ValueError(f"sketch must be 'columns', 'gaussian' or None, got {sketch!r}.")
     p = max(32, k // 2) if oversample is None else int(oversample)
     fallback = method == "auto"
     if method == "auto":
@@ -278,18 +263,9 @@ def top_eigenpairs(
         return _exact_eigenpairs(matrix, k)
     if method != "randomized":
         raise ValueError(f"method must be 'auto', 'exact' or 'randomized', got {method!r}.")
-    if sketch is None:
-        sketch = "columns" if power_iterations is None else "gaussian"
     width = min(n, k + p)
-    if sketch == "columns":
-        columns = torch.randperm(
-            n, generator=generator, device=generator.device if generator else None
-        )
-        start = matrix[:, columns[:width].to(matrix.device)]
-    else:
-        omega = torch.randn(n, width, generator=generator, dtype=matrix.dtype, device=matrix.device)
-        start = matrix @ omega
-    basis = torch.linalg.qr(start).Q
+    sketch = torch.randn(n, width, generator=generator, dtype=matrix.dtype, device=matrix.device)
+    basis = torch.linalg.qr(matrix @ sketch).Q
     passes = max_power_iterations if power_iterations is None else power_iterations
     previous = math.inf
     for done in range(passes + 1):
