@@ -42,7 +42,12 @@ RECIPE_COST = 300.0
 
 
 def _reward(state, action, state_c: float, action_w: float):
-    """The drone's reward minus ``state_c`` times the LQR's state weights and ``action_w |a - a*|^2``."""
+    """The drone's reward minus ``state_c`` times the LQR's state weights and ``action_w |a - a*|^2``.
+
+    Written term by term as :func:`quadrotor2d.regularising_cost` is, not as a difference of it:
+    the training runs amplify a last-bit difference in the reward, and this order repeats the
+    runs of finding 19.
+    """
     error = state - state.new_tensor(q.HOVER_STATE)
     error = torch.cat([error[..., :4], q.wrap_angle(error[..., 4:5]), error[..., 5:]], -1)
     cost = state_c * (error * error * state.new_tensor(q.REGULARISING_STATE_COST)).sum(-1)
@@ -71,8 +76,8 @@ class ProbeTrainer(SACTrainer):
             def relabelled(*args, **kwargs):
                 td = sample(*args, **kwargs)
                 c = self.current_cost()
-                s, a = td.get("state"), td.get("action").clamp(-1.0, 1.0)
-                r = q.reward(s, a) - c * q.regularising_cost(s, a)
+                s, a = td.get("state"), self.train_system.clip_action(td.get("action"))
+                r = q._costed_reward(s, a, c=c)  # the training reward of the system at this c
                 old = td.get(("next", "reward"))
                 failed = td.get(("next", "terminated")).reshape(old.shape)
                 td.set(("next", "reward"), torch.where(failed, old, r.reshape(old.shape)))

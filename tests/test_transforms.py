@@ -275,7 +275,6 @@ def test_randomized_eigensolver_matches_exact():
     x = torch.rand(1500, 3, generator=gen, dtype=torch.float64) * 4 - 2
     gram = gaussian_kernel(x, x, 1.0)
     vals, vecs = top_eigenpairs(gram, 100, method="exact")
-    exact_err = (gram - (vecs * vals) @ vecs.T).norm()
     # the residual test: every Ritz residual within 1 % of lambda_k, so each Ritz value
     # within that of an eigenvalue; here lambda_100 / lambda_1 ~ 1e-3
     r_vals, r_vecs = top_eigenpairs(gram, 100, method="randomized", generator=gen)
@@ -284,6 +283,7 @@ def test_randomized_eigensolver_matches_exact():
     assert ((r_vals - vals).abs() / vals).max() < 1e-3
     torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-6, atol=0)
     # both give Nystrom approximations of the same quality
+    exact_err = (gram - (vecs * vals) @ vecs.T).norm()
     rand_err = (gram - (r_vecs * r_vals) @ r_vecs.T).norm()
     assert rand_err < 1.001 * exact_err
     # a fixed number of passes, unchecked: two passes resolve the leading half to 1e-7
