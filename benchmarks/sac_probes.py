@@ -1,0 +1,289 @@
+"""Training-time probes of SDEC-SAC's recipes (finding 20 of benchmarks/RESULTS.md).
+
+Each probe trains a system's SDEC-SAC recipe (random features) with one change, on seeds and
+starts of our own (``--eval-seed``, and ``--validation-seed`` where a checkpoint is chosen),
+never on the protocol's, and prints the evaluation returns:
+
+- ``resets``: while collecting, each episode ends after every step with probability
+  ``--reset-probability`` (:class:`~sdec_trl.envs.DiscountedResets`, a truncation: targets still
+  bootstrap through it), so the replay data holds more starts of the reset distribution;
+- ``ema``: training unchanged; beside the actor, exponential moving averages of its parameters
+  (``torch.optim.swa_utils``' EMA rule, one per ``--halflives`` entry, a half-life in updates)
+  are evaluated on the same starts at every evaluation (a Polyak-averaged policy against the
+  wander between checkpoints);
+- ``lstsq``: the critic's SGD is switched off (its learning rate 0) and after every round of
+  updates the heads ``(w, b)`` are set to the ridge least-squares fit (``--ridge``, on the
+  layer-normalised features; the bias unpenalised) of the soft Bellman targets of
+  :class:`~sdec_trl.losses.SpectralSACLoss` (target critic, ``a' ~ pi(. | s')``) on
+  ``--samples`` replay samples: LSPE's critic step (Algorithm 1) inside SAC. At the end the
+  critic-greedy policy (201 actions) is evaluated beside the actor;
+- ``sgd``: the recipe itself through the same code path (the baseline of ``lstsq``).
+
+``--system lq`` is the linear-quadratic problem of ``benchmarks/lq_precision.py`` (LQR optimal;
+its action at the goal is printed). The action bound (``--saturation RUN``) evaluates a trained
+run's deterministic policy with its action scaled by ``k`` about the box's centre and clipped,
+``a_k = clip(mid + k (a - mid))``: if a tanh policy that cannot reach its bounds were what it
+lacks, ``k > 1`` would score better.
+
+    python benchmarks/sac_probes.py --probe resets --system pendulum --reset-probability 0.02 --seeds 1 --steps 15000 --eval-every 5000
+    python benchmarks/sac_probes.py --probe ema --system quadrotor2d --sigma 1 --seeds 1 2 --steps 20000 --eval-every 2500 --validation-seed 8
+    python benchmarks/sac_probes.py --probe lstsq --system lq --sigma 0.5 --ridge 0.3 --seeds 0
+    python benchmarks/sac_probes.py --saturation RUN [--eval-seed 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch.optim.swa_utils import get_ema_multi_avg_fn
+from torchrl.data.postprocs import MultiStep
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from sdec_trl.envs import DiscountedResets
+from sdec_trl.evaluation import evaluate_policy
+from sdec_trl.modules.actor import TanhNormalPolicy, tanh_normal_parts, tanh_normal_rsample
+from sdec_trl.training.recipes import make_config
+from sdec_trl.training.registry import load_run_policy
+from sdec_trl.training.sac import SACTrainer
+
+
+class ResetsTrainer(SACTrainer):
+    """The recipe, collecting through :class:`DiscountedResets` (``1 - gamma = p``)."""
+
+    reset_probability: float = 0.0
+
+    def build(self) -> None:
+        super().build()
+        self.env = TransformedEnv(
+            self.env, DiscountedResets(1.0 - self.reset_probability, seed=self.config.seed + 2)
+        )
+        postproc = None
+        if self.config.n_steps > 1:
+            postproc = MultiStep(gamma=self.train_system.gamma, n_steps=self.config.n_steps)
+        self.build_collector(self.env, TanhNormalPolicy(self.actor), postproc=postproc)
+
+
+class EMATrainer(SACTrainer):
+    """The recipe; EMAs of the actor's parameters evaluated beside it (training unchanged)."""
+
+    halflives: tuple[float, ...] = ()
+
+    def build(self) -> None:
+        super().build()
+        self.emas = [copy.deepcopy(self.actor) for _ in self.halflives]
+        self._seen = 0
+        self.rows: dict[int, dict[int, list[float]]] = {}
+
+    def train_round(self):
+        metrics = super().train_round()
+        n, self._seen = self.num_updates - self._seen, self.num_updates
+        if n:
+            actor = list(self.actor.parameters())
+            with torch.no_grad():
+                for halflife, ema in zip(self.halflives, self.emas):
+                    # n updates of the per-update EMA of decay 2^(-1/halflife) toward the
+                    # round's last parameters
+                    update = get_ema_multi_avg_fn(0.5 ** (n / halflife))
+                    update(list(ema.parameters()), actor, None)
+        return metrics
+
+    def evaluate(self, seed=None):
+        result = super().evaluate(seed)
+        seed = self.config.eval_seed if seed is None else seed
+        row = [result.mean]
+        for ema in self.emas:
+            row.append(
+                evaluate_policy(
+                    ema,
+                    self.eval_system,
+                    num_episodes=self.config.eval_episodes,
+                    seed=seed,
+                    device=self.device,
+                ).mean
+            )
+        self.rows.setdefault(self.frames, {})[seed] = row
+        return result
+
+
+class LstsqTrainer(SACTrainer):
+    """The recipe with the critic's heads fitted by ridge least squares after every round."""
+
+    samples: int = 8192
+    ridge: float = 0.3
+    enabled: bool = True
+
+    def build(self) -> None:
+        super().build()
+        if self.enabled:
+            self.optimizer.param_groups[1]["lr"] = 0.0  # the critic group (sac.py)
+
+    def train_round(self):
+        metrics = super().train_round()
+        if self.enabled and self.num_updates > 0:
+            self.solve()
+        return metrics
+
+    @torch.no_grad()
+    def solve(self) -> None:
+        loss = self.loss
+        critic = loss.qvalue_network.module
+        in_key, obs_key = loss.qvalue_network.in_keys[0], loss.actor_network.in_keys[0]
+        td = self.replay_buffer.sample(self.samples)
+        x, next_x, action = td.get(in_key), td.get(("next", in_key)), td.get("action")
+        reward = td.get(("next", "reward")).reshape(-1)
+        alive = ~td.get(("next", "terminated")).reshape(-1)
+        # the soft Bellman target of SpectralSACLoss.forward (one-step returns)
+        loc, scale = loss._actor_net(td.get(("next", obs_key)))
+        next_action, next_log_prob = tanh_normal_rsample(
+            loc, scale, loss.action_low, loss.action_high, torch.randn_like(loc)
+        )
+        target_params = loss.target_qvalue_network_params.get("module")
+        next_q = critic.values(next_x, next_action.to(action.dtype), target_params).min(0)[0]
+        if loss.value_max is not None:
+            next_q = next_q.clamp_max(loss.value_max)
+        gamma = loss.value_estimator.gamma
+        target = reward + gamma * alive.to(reward.dtype) * (next_q - loss._alpha * next_log_prob)
+        # Q = c r + gamma (psi_bar . w_eff + b): regress (target - c r) / gamma on [psi_bar, 1]
+        psi, scaled_reward = critic.embed(x, action)
+        psi = psi.to(torch.float64)
+        z = ((target - scaled_reward) / critic.discount).to(torch.float64)
+        n, m = psi.shape
+        design = torch.cat([psi, psi.new_ones(n, 1)], 1)
+        penalty = torch.full((m + 1,), self.ridge, dtype=psi.dtype)
+        penalty[-1] = 0.0
+        theta = torch.linalg.solve(design.T @ design / n + torch.diag(penalty), design.T @ z / n)
+        params = loss.qvalue_network_params.get("module")
+        weight, bias = params.get(("head", "weight")), params.get(("head", "bias"))
+        fold = torch.full((m,), critic.scale, dtype=psi.dtype)  # w_eff = w * gain * scale
+        if critic.normalize:
+            fold = fold * params.get("gain").to(psi.dtype)  # [N, m]
+        weight.data.copy_((theta[:-1] / fold).to(weight.dtype).reshape(-1, 1, m).expand_as(weight))
+        bias.data.copy_(theta[-1].to(bias.dtype).expand_as(bias))
+
+
+def _critic_greedy(trainer, system, grid: int = 201):
+    critic = trainer.loss.qvalue_network.module
+    params = trainer.loss.qvalue_network_params.get("module")
+    unit = torch.linspace(0.0, 1.0, grid)[:, None]
+    actions = system.action_low + (system.action_high - system.action_low) * unit
+
+    def greedy(state):
+        n, k = state.shape[0], actions.shape[0]
+        s = state[:, None].expand(n, k, -1).reshape(n * k, -1)
+        a = actions.to(state)[None].expand(n, k, -1).reshape(n * k, -1)
+        with torch.no_grad():
+            q = critic.values(s, a, params).min(0)[0].reshape(n, k)
+        return actions.to(state)[q.argmax(1)]
+
+    return TensorDictModule(greedy, in_keys=["state"], out_keys=["action"])
+
+
+class _Scaled(TensorDictModuleBase):
+    """A policy's deterministic action scaled by ``k`` about the box's centre, clipped."""
+
+    def __init__(self, policy, system, k: float) -> None:
+        super().__init__()
+        self.policy, self.k = policy, float(k)
+        self.in_keys, self.out_keys = list(policy.in_keys), ["action"]
+        self.mid = (system.action_high + system.action_low) / 2
+        self.half = (system.action_high - system.action_low) / 2
+
+    def forward(self, tensordict):
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = self.policy(tensordict.clone())["action"]
+        unit = (self.k * (action - self.mid) / self.half).clamp(-1.0, 1.0)
+        tensordict["action"] = (self.mid + unit * self.half).to(action)
+        return tensordict
+
+
+def saturation(run: str, eval_seed: int, ks=(1.0, 1.05, 1.1, 1.25, 1.5, 2.0)) -> None:
+    policy, system, _, frames = load_run_policy(run)
+    for k in ks:
+        result = evaluate_policy(_Scaled(policy, system, k), system, seed=eval_seed)
+        print(f"{run} ({frames} frames), eval seed {eval_seed}, k = {k:g}: {result.mean:.3f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--probe", choices=["resets", "ema", "lstsq", "sgd"])
+    parser.add_argument("--saturation", metavar="RUN", help="the action-bound probe of a run")
+    parser.add_argument("--system", default="pendulum")
+    parser.add_argument("--sigma", type=float, default=0.0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--eval-every", type=int, default=5_000)
+    parser.add_argument("--eval-seed", type=int, default=7)
+    parser.add_argument("--validation-seed", type=int, default=None)
+    parser.add_argument("--reset-probability", type=float, default=0.02)
+    parser.add_argument("--halflives", type=float, nargs="+", default=[500.0, 2000.0, 5000.0])
+    parser.add_argument("--samples", type=int, default=8192)
+    parser.add_argument("--ridge", type=float, default=0.3)
+    parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    if args.saturation:
+        saturation(args.saturation, args.eval_seed)
+        return
+    if args.probe is None:
+        parser.error("give --probe or --saturation RUN")
+    trainer_class = {
+        "resets": type("Probe", (ResetsTrainer,), {"reset_probability": args.reset_probability}),
+        "ema": type("Probe", (EMATrainer,), {"halflives": tuple(args.halflives)}),
+        "lstsq": type("Probe", (LstsqTrainer,), {"samples": args.samples, "ridge": args.ridge}),
+        "sgd": type("Probe", (LstsqTrainer,), {"enabled": False}),
+    }[args.probe]
+    extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    system, names = None, {"system": args.system, "sigma": args.sigma, "eval_seed": args.eval_seed}
+    if args.system == "lq":
+        sys.path.insert(0, str(Path(__file__).parent))
+        from lq_precision import double_integrator
+
+        system = double_integrator(args.sigma)
+        names = {"system": system.name}  # the protocol's starts, as lq_precision.py
+    for seed in args.seeds:
+        config = make_config(
+            "sac",
+            features="rff",
+            seed=seed,
+            total_steps=args.steps,
+            eval_every=args.eval_every,
+            validation_seed=args.validation_seed,
+            threads=1,
+            **names,
+            **extra,
+        )
+        t0 = time.time()
+        with tempfile.TemporaryDirectory() as tmp:
+            kwargs = {} if system is None else {"system": system}
+            trainer = trainer_class(config, tmp, progress=False, **kwargs)
+            summary = trainer.train()
+            curve = ", ".join(f"{e['mean']:.3f}" for e in summary["evaluations"])
+            line = f"{args.probe} {args.system} sigma {args.sigma:g} seed {seed}: {curve}"
+            if args.probe == "ema":
+                line += f"\n  actor, then EMAs of half-life {args.halflives} updates:"
+                for frames, row in trainer.rows.items():
+                    cells = " | ".join(" ".join(f"{v:.2f}" for v in row[s]) for s in sorted(row))
+                    line += f"\n  {frames}: {cells} (seeds {sorted(row)})"
+            if args.probe in ("lstsq", "sgd") and system is not None:
+                greedy = evaluate_policy(_critic_greedy(trainer, system), system).mean
+                net, low, high = tanh_normal_parts(trainer.actor)
+                with torch.no_grad():
+                    loc, _ = net(system.observe(torch.zeros(1, system.state_dim)))
+                goal = (high + low) / 2 + (high - low) / 2 * torch.tanh(loc)
+                line += (
+                    f"; critic-greedy {greedy:.3f}; the actor's action at the goal "
+                    f"{float(goal.flatten()[0]):+.3f}"
+                )
+            print(f"{line} ({time.time() - t0:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
