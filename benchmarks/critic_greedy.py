@@ -23,17 +23,9 @@ from sdec_trl.training.registry import get_algorithm, load_run_policy
 from sdec_trl.training.run import RunDirectory
 
 
-def actor_and_critic_greedy(run_dir, grid: int):
-    """The run's actor and its critic maximised over a grid of actions (the double-Q minimum),
-    from one read of the checkpoint; with the run's system, config and frames."""
-    _, system, config, frames = load_run_policy(run_dir)  # checks the run and its checkpoint
-    if config.algo != "sac" or config.features == "mlp":
-        raise ValueError(f"{run_dir}: a SDEC-SAC run (spectral critic) is needed.")
-    algorithm = get_algorithm(config.algo)
-    parts = algorithm.make_components(config, system)
-    algorithm.load_policy(parts, RunDirectory(run_dir).load_checkpoint(None)["algo"])
-    critic = parts["critic"].module
-    params = parts["loss"].qvalue_network_params.get("module")
+def critic_greedy_policy(critic, params, system, grid: int) -> TensorDictModule:
+    """``argmax_a min_j Q_j(s, a)`` over ``grid`` points per action coordinate, as a policy
+    on ``"state"`` (a spectral critic and its stacked head parameters)."""
     unit = torch.linspace(0.0, 1.0, grid)
     unit = (
         unit[:, None]
@@ -50,7 +42,21 @@ def actor_and_critic_greedy(run_dir, grid: int):
             q = critic.values(s, a, params).min(0)[0].reshape(n, k)
         return actions.to(state)[q.argmax(1)]
 
-    policy = TensorDictModule(greedy, in_keys=["state"], out_keys=["action"])
+    return TensorDictModule(greedy, in_keys=["state"], out_keys=["action"])
+
+
+def actor_and_critic_greedy(run_dir, grid: int):
+    """The run's actor and its critic maximised over a grid of actions (the double-Q minimum),
+    from one read of the checkpoint; with the run's system, config and frames."""
+    _, system, config, frames = load_run_policy(run_dir)  # checks the run and its checkpoint
+    if config.algo != "sac" or config.features == "mlp":
+        raise ValueError(f"{run_dir}: a SDEC-SAC run (spectral critic) is needed.")
+    algorithm = get_algorithm(config.algo)
+    parts = algorithm.make_components(config, system)
+    algorithm.load_policy(parts, RunDirectory(run_dir).load_checkpoint(None)["algo"])
+    critic = parts["critic"].module
+    params = parts["loss"].qvalue_network_params.get("module")
+    policy = critic_greedy_policy(critic, params, system, grid)
     return parts["actor"], policy, system, config, frames
 
 

@@ -41,7 +41,7 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase
 from torch.optim.swa_utils import get_ema_multi_avg_fn
 from torchrl.data.postprocs import MultiStep
 from torchrl.envs import TransformedEnv
@@ -53,6 +53,10 @@ from sdec_trl.modules.actor import TanhNormalPolicy, tanh_normal_parts, tanh_nor
 from sdec_trl.training.recipes import make_config
 from sdec_trl.training.registry import load_run_policy
 from sdec_trl.training.sac import SACTrainer
+
+sys.path.insert(0, str(Path(__file__).parent))
+from critic_greedy import critic_greedy_policy
+from lq_precision import double_integrator
 
 
 class ResetsTrainer(SACTrainer):
@@ -169,23 +173,6 @@ class LstsqTrainer(SACTrainer):
         bias.data.copy_(theta[-1].to(bias.dtype).expand_as(bias))
 
 
-def _critic_greedy(trainer, system, grid: int = 201):
-    critic = trainer.loss.qvalue_network.module
-    params = trainer.loss.qvalue_network_params.get("module")
-    unit = torch.linspace(0.0, 1.0, grid)[:, None]
-    actions = system.action_low + (system.action_high - system.action_low) * unit
-
-    def greedy(state):
-        n, k = state.shape[0], actions.shape[0]
-        s = state[:, None].expand(n, k, -1).reshape(n * k, -1)
-        a = actions.to(state)[None].expand(n, k, -1).reshape(n * k, -1)
-        with torch.no_grad():
-            q = critic.values(s, a, params).min(0)[0].reshape(n, k)
-        return actions.to(state)[q.argmax(1)]
-
-    return TensorDictModule(greedy, in_keys=["state"], out_keys=["action"])
-
-
 class _Scaled(TensorDictModuleBase):
     """A policy's deterministic action scaled by ``k`` about the box's centre, clipped."""
 
@@ -243,9 +230,6 @@ def main() -> None:
     extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     system, names = None, {"system": args.system, "sigma": args.sigma, "eval_seed": args.eval_seed}
     if args.system == "lq":
-        sys.path.insert(0, str(Path(__file__).parent))
-        from lq_precision import double_integrator
-
         system = double_integrator(args.sigma)
         names = {"system": system.name}  # the protocol's starts, as lq_precision.py
     for seed in args.seeds:
@@ -273,7 +257,10 @@ def main() -> None:
                     cells = " | ".join(" ".join(f"{v:.2f}" for v in row[s]) for s in sorted(row))
                     line += f"\n  {frames}: {cells} (seeds {sorted(row)})"
             if args.probe in ("lstsq", "sgd") and system is not None:
-                greedy = evaluate_policy(_critic_greedy(trainer, system), system).mean
+                critic = trainer.loss.qvalue_network.module
+                params = trainer.loss.qvalue_network_params.get("module")
+                greedy = critic_greedy_policy(critic, params, system, 201)
+                greedy = evaluate_policy(greedy, system).mean
                 net, low, high = tanh_normal_parts(trainer.actor)
                 with torch.no_grad():
                     loc, _ = net(system.observe(torch.zeros(1, system.state_dim)))
