@@ -15,7 +15,8 @@ never on the protocol's, and prints the evaluation returns:
   updates the heads ``(w, b)`` are set to the ridge least-squares fit (``--ridge``, on the
   layer-normalised features; the bias unpenalised) of the soft Bellman targets of
   :class:`~sdec_trl.losses.SpectralSACLoss` (target critic, ``a' ~ pi(. | s')``) on
-  ``--samples`` replay samples: LSPE's critic step (Algorithm 1) inside SAC. At the end the
+  ``--samples`` replay samples (of the last ``--recent`` frames only, if given: nearer the
+  current policy's distribution): LSPE's critic step (Algorithm 1) inside SAC. At the end the
   critic-greedy policy (201 actions) is evaluated beside the actor;
 - ``sgd``: the recipe itself through the same code path (the baseline of ``lstsq``).
 
@@ -122,6 +123,7 @@ class LstsqTrainer(SACTrainer):
 
     samples: int = 8192
     ridge: float = 0.3
+    recent: int | None = None
     enabled: bool = True
 
     def build(self) -> None:
@@ -140,7 +142,12 @@ class LstsqTrainer(SACTrainer):
         loss = self.loss
         critic = loss.qvalue_network.module
         in_key, obs_key = loss.qvalue_network.in_keys[0], loss.actor_network.in_keys[0]
-        td = self.replay_buffer.sample(self.samples)
+        if self.recent is None:
+            td = self.replay_buffer.sample(self.samples)
+        else:  # the last `recent` frames (the storage holds them in order until it is full)
+            stored = len(self.replay_buffer)
+            index = torch.randint(max(0, stored - self.recent), stored, (self.samples,))
+            td = self.replay_buffer.storage[index]
         x, next_x, action = td.get(in_key), td.get(("next", in_key)), td.get("action")
         reward = td.get(("next", "reward")).reshape(-1)
         alive = ~td.get(("next", "terminated")).reshape(-1)
@@ -159,18 +166,22 @@ class LstsqTrainer(SACTrainer):
         psi, scaled_reward = critic.embed(x, action)
         psi = psi.to(torch.float64)
         z = ((target - scaled_reward) / critic.discount).to(torch.float64)
-        n, m = psi.shape
-        design = torch.cat([psi, psi.new_ones(n, 1)], 1)
-        penalty = torch.full((m + 1,), self.ridge, dtype=psi.dtype)
-        penalty[-1] = 0.0
-        theta = torch.linalg.solve(design.T @ design / n + torch.diag(penalty), design.T @ z / n)
         params = loss.qvalue_network_params.get("module")
-        weight, bias = params.get(("head", "weight")), params.get(("head", "bias"))
-        fold = torch.full((m,), critic.scale, dtype=psi.dtype)  # w_eff = w * gain * scale
-        if critic.normalize:
-            fold = fold * params.get("gain").to(psi.dtype)  # [N, m]
-        weight.data.copy_((theta[:-1] / fold).to(weight.dtype).reshape(-1, 1, m).expand_as(weight))
-        bias.data.copy_(theta[-1].to(bias.dtype).expand_as(bias))
+        weight, bias = params.get(("head", "weight")), params.get(("head", "bias"))  # [N, 1, k]
+        heads = critic.heads  # independent heads: head j reads feature block j only
+        blocks = psi.reshape(psi.shape[0], heads, -1)
+        n, k = blocks.shape[0], blocks.shape[-1]
+        penalty = torch.full((k + 1,), self.ridge, dtype=psi.dtype)
+        penalty[-1] = 0.0
+        for j in range(weight.shape[0]):
+            design = torch.cat([blocks[:, j % heads], psi.new_ones(n, 1)], 1)
+            gram = design.T @ design / n + torch.diag(penalty)
+            theta = torch.linalg.solve(gram, design.T @ z / n)
+            fold = torch.full((k,), critic.scale, dtype=psi.dtype)  # w_eff = w * gain * scale
+            if critic.normalize:
+                fold = fold * params.get("gain")[j].to(psi.dtype)
+            weight.data[j, 0] = (theta[:-1] / fold).to(weight.dtype)
+            bias.data[j] = theta[-1].to(bias.dtype)
 
 
 class _Scaled(TensorDictModuleBase):
@@ -213,6 +224,9 @@ def main() -> None:
     parser.add_argument("--halflives", type=float, nargs="+", default=[500.0, 2000.0, 5000.0])
     parser.add_argument("--samples", type=int, default=8192)
     parser.add_argument("--ridge", type=float, default=0.3)
+    parser.add_argument(
+        "--recent", type=int, default=None, help="lstsq: fit on the last N frames only"
+    )
     parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -224,7 +238,11 @@ def main() -> None:
     trainer_class = {
         "resets": type("Probe", (ResetsTrainer,), {"reset_probability": args.reset_probability}),
         "ema": type("Probe", (EMATrainer,), {"halflives": tuple(args.halflives)}),
-        "lstsq": type("Probe", (LstsqTrainer,), {"samples": args.samples, "ridge": args.ridge}),
+        "lstsq": type(
+            "Probe",
+            (LstsqTrainer,),
+            {"samples": args.samples, "ridge": args.ridge, "recent": args.recent},
+        ),
         "sgd": type("Probe", (LstsqTrainer,), {"enabled": False}),
     }[args.probe]
     extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
