@@ -52,6 +52,16 @@ def double_integrator(sigma: float = 1.0) -> ControlSystem:
     )  # fmt: skip
 
 
+def action_at_goal(actor, system) -> float:
+    """The deterministic action (the mode, ``tanh(loc)`` in the box) of a tanh-Gaussian actor
+    at the origin, the goal state (first coordinate)."""
+    net, low, high = tanh_normal_parts(actor)
+    with torch.no_grad():
+        loc, _ = net(system.observe(torch.zeros(1, system.state_dim)))
+        at_goal = (high + low) / 2 + (high - low) / 2 * torch.tanh(loc)
+    return float(at_goal.flatten()[0])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000)
@@ -80,16 +90,13 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             trainer = SACTrainer(config, tmp, system=system, progress=False)
             summary = trainer.train()
-            net, low, high = tanh_normal_parts(trainer.actor)
-            with torch.no_grad():  # the deterministic action (the mode) at the goal state
-                loc, _ = net(system.observe(torch.zeros(1, 2)))
-                at_goal = (high + low) / 2 + (high - low) / 2 * torch.tanh(loc)
+            at_goal = action_at_goal(trainer.actor, system)
         curve = ", ".join(f"{e['mean']:.3f}" for e in summary["evaluations"])
         ratio = summary["final_return_mean"] / lqr.mean
         print(
             f"SDEC-SAC {args.features} seed {seed}: {summary['final_return_mean']:.4f} "
             f"(LQR ratio {ratio:.3f}); curve {curve}; action at the goal "
-            f"{float(at_goal.flatten()[0]):+.4f} (LQR: 0); {time.time() - t0:.0f} s"
+            f"{at_goal:+.4f} (LQR: 0); {time.time() - t0:.0f} s"
         )
 
 

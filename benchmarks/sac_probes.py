@@ -18,7 +18,7 @@ never on the protocol's, and prints the evaluation returns:
   ``--samples`` replay samples (of the last ``--recent`` frames only, if given: nearer the
   current policy's distribution): LSPE's critic step (Algorithm 1) inside SAC. At the end the
   critic-greedy policy (201 actions) is evaluated beside the actor;
-- ``sgd``: the recipe itself through the same code path (the baseline of ``lstsq``).
+- ``sgd``: the recipe itself, unchanged (the baseline of ``lstsq``).
 
 ``--system lq`` is the linear-quadratic problem of ``benchmarks/lq_precision.py`` (LQR optimal;
 its action at the goal is printed). The action bound (``--saturation RUN``) evaluates a trained
@@ -44,20 +44,19 @@ from pathlib import Path
 import torch
 from tensordict.nn import TensorDictModuleBase
 from torch.optim.swa_utils import get_ema_multi_avg_fn
-from torchrl.data.postprocs import MultiStep
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from sdec_trl.envs import DiscountedResets
 from sdec_trl.evaluation import evaluate_policy
-from sdec_trl.modules.actor import TanhNormalPolicy, tanh_normal_parts, tanh_normal_rsample
+from sdec_trl.modules.actor import tanh_normal_rsample
 from sdec_trl.training.recipes import make_config
 from sdec_trl.training.registry import load_run_policy
 from sdec_trl.training.sac import SACTrainer
 
 sys.path.insert(0, str(Path(__file__).parent))
 from critic_greedy import critic_greedy_policy
-from lq_precision import double_integrator
+from lq_precision import action_at_goal, double_integrator
 
 
 class ResetsTrainer(SACTrainer):
@@ -65,15 +64,12 @@ class ResetsTrainer(SACTrainer):
 
     reset_probability: float = 0.0
 
-    def build(self) -> None:
-        super().build()
+    def build_collector(self, env, policy, postproc=None) -> None:
+        # the env the trainer built (its reward scaling included), wrapped once more
         self.env = TransformedEnv(
-            self.env, DiscountedResets(1.0 - self.reset_probability, seed=self.config.seed + 2)
+            env, DiscountedResets(1.0 - self.reset_probability, seed=self.config.seed + 2)
         )
-        postproc = None
-        if self.config.n_steps > 1:
-            postproc = MultiStep(gamma=self.train_system.gamma, n_steps=self.config.n_steps)
-        self.build_collector(self.env, TanhNormalPolicy(self.actor), postproc=postproc)
+        super().build_collector(self.env, policy, postproc=postproc)
 
 
 class EMATrainer(SACTrainer):
@@ -124,16 +120,14 @@ class LstsqTrainer(SACTrainer):
     samples: int = 8192
     ridge: float = 0.3
     recent: int | None = None
-    enabled: bool = True
 
     def build(self) -> None:
         super().build()
-        if self.enabled:
-            self.optimizer.param_groups[1]["lr"] = 0.0  # the critic group (sac.py)
+        self.optimizer.param_groups[1]["lr"] = 0.0  # the critic group (sac.py)
 
     def train_round(self):
         metrics = super().train_round()
-        if self.enabled and self.num_updates > 0:
+        if self.num_updates > 0:
             self.solve()
         return metrics
 
@@ -243,7 +237,7 @@ def main() -> None:
             (LstsqTrainer,),
             {"samples": args.samples, "ridge": args.ridge, "recent": args.recent},
         ),
-        "sgd": type("Probe", (LstsqTrainer,), {"enabled": False}),
+        "sgd": SACTrainer,
     }[args.probe]
     extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     system, names = None, {"system": args.system, "sigma": args.sigma, "eval_seed": args.eval_seed}
@@ -279,13 +273,9 @@ def main() -> None:
                 params = trainer.loss.qvalue_network_params.get("module")
                 greedy = critic_greedy_policy(critic, params, system, 201)
                 greedy = evaluate_policy(greedy, system).mean
-                net, low, high = tanh_normal_parts(trainer.actor)
-                with torch.no_grad():
-                    loc, _ = net(system.observe(torch.zeros(1, system.state_dim)))
-                goal = (high + low) / 2 + (high - low) / 2 * torch.tanh(loc)
                 line += (
                     f"; critic-greedy {greedy:.3f}; the actor's action at the goal "
-                    f"{float(goal.flatten()[0]):+.3f}"
+                    f"{action_at_goal(trainer.actor, system):+.3f}"
                 )
             print(f"{line} ({time.time() - t0:.0f} s)", flush=True)
 
