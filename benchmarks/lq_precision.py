@@ -1,14 +1,21 @@
 """Precision near a goal (issue #11 item 4): SDEC-SAC against LQR where LQR is optimal.
 
-A noisy double integrator with a quadratic reward, ``p' = p + dt v``, ``v' = v + dt u`` (noise
-on ``v``), ``r = -(p^2 + 0.1 v^2 + 0.5 u^2)``, ``u`` in [-1, 1], starts ``p ~ U(-0.4, 0.4)``,
-``v ~ U(-0.2, 0.2)``: the LQR law (gain about [1.3, 1.6]) stays inside the box from every start
-(the script checks it), so the LQR about the origin is the optimal policy. Prints
-the evaluation return (the protocol: 50 fixed starts, deterministic policy) of LQR and of
-SDEC-SAC per seed, the ratio, and the learned policy's action at the goal (a steady-state
-offset shows there).
+``--task lq``: a noisy double integrator with a quadratic reward, ``p' = p + dt v``,
+``v' = v + dt u`` (noise on ``v``), ``r = -(p^2 + 0.1 v^2 + 0.5 u^2)``, ``u`` in [-1, 1],
+starts ``p ~ U(-0.4, 0.4)``, ``v ~ U(-0.2, 0.2)``: the LQR law (gain about [1.3, 1.6]) stays
+inside the box from every start (the script checks it), so the LQR about the origin is the
+optimal policy. ``--task balance``: the nonlinear stabilisation task of
+:func:`pendulum_balance` (the library's pendulum started near the top), against LQR, the
+receding-horizon iLQR (``ilqr-mpc``, warm-started from the LQR closed loop) and dynamic
+programming on a grid.
 
-    python benchmarks/lq_precision.py [--steps 20000] [--seeds 0 1 2] [--features rff] [--set k=v ...]
+Prints the evaluation return (the protocol: 50 fixed starts, deterministic policy) of the
+model-based controllers and of SDEC-SAC per seed, the ratio to LQR, and the learned policy's
+action at the goal (a steady-state offset shows there). With ``--validation-seed`` each run's
+deployed policy is its checkpoint of best return on those starts (the library's
+``validation_seed``), reported on the protocol's.
+
+    python benchmarks/lq_precision.py [--task lq] [--steps 20000] [--seeds 0 1 2] [--features rff] [--validation-seed 8] [--set k=v ...]
 """
 
 import argparse
@@ -21,6 +28,7 @@ from sdec_trl import ControlSystem, make_env
 from sdec_trl.baselines import make_controller
 from sdec_trl.evaluation import EVAL_SEED, evaluate_policy
 from sdec_trl.modules.actor import tanh_normal_parts
+from sdec_trl.systems import pendulum
 from sdec_trl.training import SACTrainer
 from sdec_trl.training.recipes import make_config
 
@@ -52,6 +60,27 @@ def double_integrator(sigma: float = 1.0) -> ControlSystem:
     )  # fmt: skip
 
 
+def _balance_s0(batch_size, generator):
+    u = torch.rand(batch_size, 2, generator=generator, device=generator.device)
+    return (2.0 * u - 1.0) * torch.tensor([0.3, 0.5], device=generator.device)
+
+
+def pendulum_balance(sigma: float = 1.0) -> ControlSystem:
+    """The nonlinear stabilisation task: the library's pendulum (dynamics, reward, noise, torque
+    bound 2) started near the top, ``theta ~ U(-0.3, 0.3)``, ``theta_dot ~ U(-0.5, 0.5)``, 100
+    steps (5 s). Gravity's torque ``15 sin(theta)`` against at most ``3 * 2``: the bound binds
+    from ``|theta| > 0.41`` at rest, so the law must be right where the system is not linear."""
+    return ControlSystem(
+        name="pendulum_balance", state_dim=2, action_dim=1, dynamics=pendulum.dynamics,
+        reward=pendulum.reward, observe=pendulum.observe, sample_initial_state=_balance_s0,
+        action_low=[-pendulum.MAX_TORQUE], action_high=[pendulum.MAX_TORQUE],
+        noise_std=[0.0, sigma * pendulum.DT], horizon=100, dt=pendulum.DT, gamma=0.99,
+        observation_low=[-1.0, -1.0, -pendulum.MAX_SPEED],
+        observation_high=[1.0, 1.0, pendulum.MAX_SPEED], target_state=[0.0, 0.0],
+        target_action=[0.0], reward_max=0.0, angle_coordinates=[0],
+    )  # fmt: skip
+
+
 def action_at_goal(actor, system) -> float:
     """The deterministic action (the mode, ``tanh(loc)`` in the box) of a tanh-Gaussian actor
     at the origin, the goal state (first coordinate)."""
@@ -62,29 +91,55 @@ def action_at_goal(actor, system) -> float:
     return float(at_goal.flatten()[0])
 
 
+#: the model-based references of each task (controller, options)
+REFERENCES = {
+    "lq": [("lqr", {})],
+    "balance": [
+        ("lqr", {}),
+        ("ilqr-mpc", {"horizon": 40, "replan_every": 1, "iterations": 3,
+                      "initial_iterations": 100, "initial_guess": ("target", "lqr")}),
+        ("dp", {"state_low": (None, -8.0), "state_high": (None, 8.0)}),
+    ],
+}  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", choices=sorted(REFERENCES), default="lq")
     parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--eval-every", type=int, default=None, help="default: steps / 4")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--features", default="rff")
-    parser.add_argument("--sigma", type=float, default=0.5)
+    parser.add_argument("--sigma", type=float, default=None, help="default: 0.5 (lq), 1 (balance)")
+    parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
+    parser.add_argument("--validation-seed", type=int, default=None)
     parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    system = double_integrator(args.sigma)
-    lqr_policy = make_controller("lqr", system)
-    lqr = evaluate_policy(lqr_policy, system)
-    with torch.no_grad():
-        peak = make_env(system, num_envs=50, seed=EVAL_SEED).rollout(100, lqr_policy)["action"]
-    print(
-        f"LQR: {lqr.mean:.4f} +- {lqr.std:.4f} (largest |u| on the evaluation starts: "
-        f"{float(peak.abs().max()):.3f}, the box is 1)"
-    )
+    if args.task == "lq":
+        system = double_integrator(0.5 if args.sigma is None else args.sigma)
+    else:
+        system = pendulum_balance(1.0 if args.sigma is None else args.sigma)
+    lqr = None
+    for name, options in REFERENCES[args.task]:
+        t0 = time.time()
+        policy = make_controller(name, system, **options)
+        result = evaluate_policy(policy, system, seed=args.eval_seed)
+        line = f"{name}: {result.mean:.4f} +- {result.std:.4f} ({time.time() - t0:.0f} s)"
+        if name == "lqr":
+            lqr = result
+            with torch.no_grad():
+                env = make_env(system, num_envs=50, seed=args.eval_seed)
+                peak = env.rollout(system.horizon, policy)["action"].abs().max()
+            bound = float(system.action_high.max())
+            line += f" (largest |u| on the evaluation starts: {float(peak):.3f}, the box {bound:g})"
+        print(line, flush=True)
     extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     for seed in args.seeds:
         config = make_config(
             "sac", system=system.name, features=args.features, seed=seed,
-            total_steps=args.steps, eval_every=args.steps // 4, threads=1, **extra,
+            total_steps=args.steps, eval_every=args.eval_every or args.steps // 4, threads=1,
+            eval_seed=args.eval_seed, validation_seed=args.validation_seed, **extra,
         )  # fmt: skip
         t0 = time.time()
         with tempfile.TemporaryDirectory() as tmp:
@@ -92,12 +147,19 @@ def main() -> None:
             summary = trainer.train()
             at_goal = action_at_goal(trainer.actor, system)
         curve = ", ".join(f"{e['mean']:.3f}" for e in summary["evaluations"])
-        ratio = summary["final_return_mean"] / lqr.mean
-        print(
-            f"SDEC-SAC {args.features} seed {seed}: {summary['final_return_mean']:.4f} "
-            f"(LQR ratio {ratio:.3f}); curve {curve}; action at the goal "
-            f"{at_goal:+.4f} (LQR: 0); {time.time() - t0:.0f} s"
+        final = summary["final_return_mean"]
+        line = (
+            f"SDEC-SAC {args.features} seed {seed}: last {final:.4f} (LQR ratio "
+            f"{final / lqr.mean:.3f}); curve {curve}; action at the goal {at_goal:+.4f} "
+            f"(LQR: 0); {time.time() - t0:.0f} s"
         )
+        if summary["best"] is not None:
+            best = summary["best"]
+            line += (
+                f"; chosen on validation starts: {best['mean']:.4f} at {best['frames']} "
+                f"(LQR ratio {best['mean'] / lqr.mean:.3f})"
+            )
+        print(line, flush=True)
 
 
 if __name__ == "__main__":

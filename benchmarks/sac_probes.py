@@ -11,17 +11,17 @@ never on the protocol's, and prints the evaluation returns:
   (``torch.optim.swa_utils``' EMA rule, one per ``--halflives`` entry, a half-life in updates)
   are evaluated on the same starts at every evaluation (a Polyak-averaged policy against the
   wander between checkpoints);
-- ``lstsq``: the critic's SGD is switched off (its learning rate 0) and after every round of
-  updates the heads ``(w, b)`` are set to the ridge least-squares fit (``--ridge``, on the
-  layer-normalised features; the bias unpenalised) of the soft Bellman targets of
-  :class:`~sdec_trl.losses.SpectralSACLoss` (target critic, ``a' ~ pi(. | s')``) on
-  ``--samples`` replay samples (of the last ``--recent`` frames only, if given: nearer the
-  current policy's distribution): LSPE's critic step (Algorithm 1) inside SAC. At the end the
-  critic-greedy policy (201 actions) is evaluated beside the actor;
+- ``lstsq``: the library's ``critic_fit="lstsq"`` (:class:`~sdec_trl.training.SACConfig`):
+  the critic's SGD off, and after every round of updates the heads ``(w, b)`` set to the
+  ridge least-squares fit (``--ridge``, on the layer-normalised features; the bias
+  unpenalised) of the soft Bellman targets (:meth:`~sdec_trl.losses.SpectralSACLoss.fit_critic`)
+  on ``--samples`` draws from the last ``--recent`` frames (default: the whole buffer): LSPE's
+  critic step (Algorithm 1) inside SAC. At the end the critic-greedy policy (201 actions) is
+  evaluated beside the actor; ``lstsq-ema`` adds the EMAs of ``ema``;
 - ``sgd``: the recipe itself, unchanged (the baseline of ``lstsq``).
 
 ``--system lq`` is the linear-quadratic problem of ``benchmarks/lq_precision.py`` (LQR optimal;
-its action at the goal is printed). The action bound (``--saturation RUN``) evaluates a trained
+its action at the goal is printed), ``--system balance`` its nonlinear stabilisation task. The action bound (``--saturation RUN``) evaluates a trained
 run's deterministic policy with its action scaled by ``k`` about the box's centre and clipped,
 ``a_k = clip(mid + k (a - mid))``: if a tanh policy that cannot reach its bounds were what it
 lacks, ``k > 1`` would score better.
@@ -49,14 +49,13 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from sdec_trl.envs import DiscountedResets
 from sdec_trl.evaluation import evaluate_policy
-from sdec_trl.modules.actor import tanh_normal_rsample
 from sdec_trl.training.recipes import make_config
 from sdec_trl.training.registry import load_run_policy
 from sdec_trl.training.sac import SACTrainer
 
 sys.path.insert(0, str(Path(__file__).parent))
 from critic_greedy import critic_greedy_policy
-from lq_precision import action_at_goal, double_integrator
+from lq_precision import action_at_goal, double_integrator, pendulum_balance
 
 
 class ResetsTrainer(SACTrainer):
@@ -114,70 +113,6 @@ class EMATrainer(SACTrainer):
         return result
 
 
-class LstsqTrainer(SACTrainer):
-    """The recipe with the critic's heads fitted by ridge least squares after every round."""
-
-    samples: int = 8192
-    ridge: float = 0.3
-    recent: int | None = None
-
-    def build(self) -> None:
-        super().build()
-        self.optimizer.param_groups[1]["lr"] = 0.0  # the critic group (sac.py)
-
-    def train_round(self):
-        metrics = super().train_round()
-        if self.num_updates > 0:
-            self.solve()
-        return metrics
-
-    @torch.no_grad()
-    def solve(self) -> None:
-        loss = self.loss
-        critic = loss.qvalue_network.module
-        in_key, obs_key = loss.qvalue_network.in_keys[0], loss.actor_network.in_keys[0]
-        if self.recent is None:
-            td = self.replay_buffer.sample(self.samples)
-        else:  # the last `recent` frames (the storage holds them in order until it is full)
-            stored = len(self.replay_buffer)
-            index = torch.randint(max(0, stored - self.recent), stored, (self.samples,))
-            td = self.replay_buffer.storage[index]
-        x, next_x, action = td.get(in_key), td.get(("next", in_key)), td.get("action")
-        reward = td.get(("next", "reward")).reshape(-1)
-        alive = ~td.get(("next", "terminated")).reshape(-1)
-        # the soft Bellman target of SpectralSACLoss.forward (one-step returns)
-        loc, scale = loss._actor_net(td.get(("next", obs_key)))
-        next_action, next_log_prob = tanh_normal_rsample(
-            loc, scale, loss.action_low, loss.action_high, torch.randn_like(loc)
-        )
-        target_params = loss.target_qvalue_network_params.get("module")
-        next_q = critic.values(next_x, next_action.to(action.dtype), target_params).min(0)[0]
-        if loss.value_max is not None:
-            next_q = next_q.clamp_max(loss.value_max)
-        gamma = loss.value_estimator.gamma
-        target = reward + gamma * alive.to(reward.dtype) * (next_q - loss._alpha * next_log_prob)
-        # Q = c r + gamma (psi_bar . w_eff + b): regress (target - c r) / gamma on [psi_bar, 1]
-        psi, scaled_reward = critic.embed(x, action)
-        psi = psi.to(torch.float64)
-        z = ((target - scaled_reward) / critic.discount).to(torch.float64)
-        params = loss.qvalue_network_params.get("module")
-        weight, bias = params.get(("head", "weight")), params.get(("head", "bias"))  # [N, 1, k]
-        heads = critic.heads  # independent heads: head j reads feature block j only
-        blocks = psi.reshape(psi.shape[0], heads, -1)
-        n, k = blocks.shape[0], blocks.shape[-1]
-        penalty = torch.full((k + 1,), self.ridge, dtype=psi.dtype)
-        penalty[-1] = 0.0
-        for j in range(weight.shape[0]):
-            design = torch.cat([blocks[:, j % heads], psi.new_ones(n, 1)], 1)
-            gram = design.T @ design / n + torch.diag(penalty)
-            theta = torch.linalg.solve(gram, design.T @ z / n)
-            fold = torch.full((k,), critic.scale, dtype=psi.dtype)  # w_eff = w * gain * scale
-            if critic.normalize:
-                fold = fold * params.get("gain")[j].to(psi.dtype)
-            weight.data[j, 0] = (theta[:-1] / fold).to(weight.dtype)
-            bias.data[j] = theta[-1].to(bias.dtype)
-
-
 class _Scaled(TensorDictModuleBase):
     """A policy's deterministic action scaled by ``k`` about the box's centre, clipped."""
 
@@ -205,7 +140,7 @@ def saturation(run: str, eval_seed: int, ks=(1.0, 1.05, 1.1, 1.25, 1.5, 2.0)) ->
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--probe", choices=["resets", "ema", "lstsq", "sgd"])
+    parser.add_argument("--probe", choices=["resets", "ema", "lstsq", "lstsq-ema", "sgd"])
     parser.add_argument("--saturation", metavar="RUN", help="the action-bound probe of a run")
     parser.add_argument("--system", default="pendulum")
     parser.add_argument("--sigma", type=float, default=0.0)
@@ -229,21 +164,27 @@ def main() -> None:
         return
     if args.probe is None:
         parser.error("give --probe or --saturation RUN")
+    extra = {}
+    if args.probe in ("lstsq", "lstsq-ema"):  # the library's critic_fit="lstsq"
+        window = 10**9 if args.recent is None else args.recent  # None: the whole buffer
+        extra = {
+            "critic_fit": "lstsq",
+            "critic_window": window,
+            "critic_fit_samples": args.samples,
+            "critic_fit_ridge": args.ridge,
+        }
     trainer_class = {
         "resets": type("Probe", (ResetsTrainer,), {"reset_probability": args.reset_probability}),
         "ema": type("Probe", (EMATrainer,), {"halflives": tuple(args.halflives)}),
-        "lstsq": type(
-            "Probe",
-            (LstsqTrainer,),
-            {"samples": args.samples, "ridge": args.ridge, "recent": args.recent},
-        ),
+        "lstsq": SACTrainer,
+        "lstsq-ema": type("Probe", (EMATrainer,), {"halflives": tuple(args.halflives)}),
         "sgd": SACTrainer,
     }[args.probe]
-    extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    extra.update({k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)})
     system, names = None, {"system": args.system, "sigma": args.sigma, "eval_seed": args.eval_seed}
-    if args.system == "lq":
-        system = double_integrator(args.sigma)
-        names = {"system": system.name}  # the protocol's starts, as lq_precision.py
+    if args.system in ("lq", "balance"):
+        system = (double_integrator if args.system == "lq" else pendulum_balance)(args.sigma)
+        names = {"system": system.name, "eval_seed": args.eval_seed}
     for seed in args.seeds:
         config = make_config(
             "sac",
@@ -263,12 +204,18 @@ def main() -> None:
             summary = trainer.train()
             curve = ", ".join(f"{e['mean']:.3f}" for e in summary["evaluations"])
             line = f"{args.probe} {args.system} sigma {args.sigma:g} seed {seed}: {curve}"
-            if args.probe == "ema":
+            if args.validation_seed is not None:
+                best = trainer.best_evaluation()
+                validation = ", ".join(
+                    f"{e['validation_mean']:.3f}" for e in summary["evaluations"]
+                )
+                line += f"; validation {validation}; chosen {best['mean']:.3f} at {best['frames']}"
+            if args.probe in ("ema", "lstsq-ema"):
                 line += f"\n  actor, then EMAs of half-life {args.halflives} updates:"
                 for frames, row in trainer.rows.items():
                     cells = " | ".join(" ".join(f"{v:.2f}" for v in row[s]) for s in sorted(row))
                     line += f"\n  {frames}: {cells} (seeds {sorted(row)})"
-            if args.probe in ("lstsq", "sgd") and system is not None:
+            if args.probe in ("lstsq", "lstsq-ema", "sgd") and system is not None:
                 critic = trainer.loss.qvalue_network.module
                 params = trainer.loss.qvalue_network_params.get("module")
                 greedy = critic_greedy_policy(critic, params, system, 201)

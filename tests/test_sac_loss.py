@@ -535,3 +535,90 @@ def test_value_cap_of_the_config_is_the_scaled_reward_bound_over_one_minus_gamma
     shifted.reward_max = None
     with pytest.raises(ValueError, match="value_cap=True needs a bound on the rewards"):
         make_sac_components(config, shifted)
+
+
+def _independent_heads_loss(m=16):
+    feats = RandomFourierFeatures(ENV.system, 2 * m, seed=0)
+    module = TensorDictModule(
+        SpectralCritic(feats, normalize=True, scale=3.0, heads=2),
+        ["state", "action"],
+        ["state_action_value"],
+    )
+    torch.manual_seed(2)
+    loss = SpectralSACLoss(make_actor(ENV.system, hidden=(32, 32)), module)
+    loss.make_value_estimator(gamma=0.97)
+    SoftUpdate(loss, tau=0.01)
+    return loss
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: spectral_loss("rff"),
+        lambda: spectral_loss("nystrom", normalize=True),
+        _independent_heads_loss,
+    ],
+    ids=["rff", "nystrom-normalised", "independent-heads"],
+)
+def test_fit_critic_is_the_ridge_least_squares_fit_of_the_soft_targets(make):
+    """fit_critic's heads equal an independent solve (numpy's lstsq on the design augmented by
+    ridge rows, the bias unpenalised) of (y - c r) / gamma on each head's features, with y the
+    soft target of the same draws; its Q has the smallest regularised residual: moving any
+    head's weights raises it."""
+    import numpy as np
+
+    loss, lam = make(), 0.05
+    critic = loss.qvalue_network.module
+    params = loss.qvalue_network_params["module"]
+    if critic.normalize:  # a gain away from one: the fit must divide it out of w
+        params["gain"].data.copy_(torch.linspace(0.5, 2.0, params["gain"].shape[-1]))
+    torch.nn.init.normal_(loss.target_qvalue_network_params["module", "head", "weight"])
+    data = batch(25)
+    torch.manual_seed(5)
+    target = loss.soft_target(data).double()
+    torch.manual_seed(5)
+    out = loss.fit_critic(data, ridge=lam)
+    psi, cr = critic.embed(data["state"], data["action"])
+    z = ((target - cr.double()) / critic.discount).numpy()
+    n = psi.shape[0]
+    blocks = psi.double().reshape(n, critic.heads, -1)
+    weight, bias = (t.detach() for t in critic._head_weights(params))
+    for j in range(params["head", "weight"].shape[0]):
+        x = blocks[:, j % critic.heads].numpy()
+        k = x.shape[1]
+        design = np.concatenate([x, np.ones((n, 1))], 1) / math.sqrt(n)
+        ridge_rows = np.concatenate([math.sqrt(lam) * np.eye(k), np.zeros((k, 1))], 1)
+        theta = np.linalg.lstsq(
+            np.concatenate([design, ridge_rows]),
+            np.concatenate([z / math.sqrt(n), np.zeros(k)]),
+            rcond=None,
+        )[0]
+        np.testing.assert_allclose(weight[j].double().numpy(), theta[:-1], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(float(bias[j]), theta[-1], rtol=1e-4, atol=1e-4)
+    q = critic.values(data["state"], data["action"], params).detach().double()
+    rms = (q - target).pow(2).mean(-1).sqrt()
+    assert out["fit_residual_rms"] == pytest.approx(float(rms.max()), rel=1e-4)
+
+    def objective(w):  # the regularised mean-squared residual on Q's scale / gamma^2, head 0
+        pred = blocks[:, 0] @ w + bias[0].double()
+        return float((pred - torch.as_tensor(z)).pow(2).mean() + lam * w.pow(2).sum())
+
+    best = objective(weight[0].double())
+    for seed in range(5):
+        step = 1e-2 * torch.randn(weight.shape[-1], generator=torch.Generator().manual_seed(seed))
+        assert objective(weight[0].double() + step.double()) > best
+
+
+def test_fit_critic_refuses_the_mlp_critic_and_a_negative_ridge():
+    with pytest.raises(ValueError, match="fit_critic needs a SpectralCritic"):
+        mlp_loss().fit_critic(batch(), ridge=0.1)
+    with pytest.raises(ValueError, match="ridge"):
+        spectral_loss().fit_critic(batch(), ridge=-1.0)
+    from sdec_trl.training import SACConfig
+
+    with pytest.raises(ValueError, match="critic_fit='lstsq' solves the spectral critic"):
+        SACConfig(features="mlp", critic_fit="lstsq")
+    with pytest.raises(ValueError, match="critic_fit must be 'sgd' or 'lstsq'"):
+        SACConfig(critic_fit="adam")
+    with pytest.raises(ValueError, match="critic_window"):
+        SACConfig(critic_fit="lstsq", critic_window=0)

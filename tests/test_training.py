@@ -1,6 +1,7 @@
 """The SAC training pipeline: learning, exact resume, run-folder safety, divergence, the CLI."""
 
 import json
+import math
 import os
 import tempfile
 
@@ -72,13 +73,21 @@ def _uniform_policy(system):
     return TensorDictModule(act, in_keys=["observation"], out_keys=["action"])
 
 
-@pytest.mark.parametrize("features", ["rff", "nystrom", "mlp"])
-def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, features):
-    full = SACTrainer(tiny(features=features), tmp_path / "full", progress=False)
+@pytest.mark.parametrize(
+    "features, options",
+    [("rff", {}), ("nystrom", {}), ("mlp", {}), ("rff", {"critic_fit": "lstsq"})],
+    ids=["rff", "nystrom", "mlp", "rff-lstsq"],
+)
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, features, options):
+    full = SACTrainer(tiny(features=features, **options), tmp_path / "full", progress=False)
     full.train()
-    half = SACTrainer(tiny(features=features, total_steps=400), tmp_path / "half", progress=False)
+    half = SACTrainer(
+        tiny(features=features, total_steps=400, **options), tmp_path / "half", progress=False
+    )
     half.train()
-    resumed = SACTrainer(tiny(features=features), tmp_path / "half", resume=True, progress=False)
+    resumed = SACTrainer(
+        tiny(features=features, **options), tmp_path / "half", resume=True, progress=False
+    )
     assert resumed.frames == 400
     resumed.train()
     a, b = full.loss.state_dict(), resumed.loss.state_dict()
@@ -129,6 +138,29 @@ def test_non_finite_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp
     ):
         resumed.train()
     assert ckpt.read_bytes() == before
+
+
+def test_the_least_squares_critic_fits_the_last_window_of_frames(tmp_path):
+    """critic_fit="lstsq": the heads leave the optimizer, every round's fit draws from the last
+    critic_window frames only (here the last round's 100, the buffer wrapped: 800 frames in
+    500 slots), and the heads are what fit_critic solved."""
+    config = tiny(critic_fit="lstsq", critic_window=100, buffer_size=500, critic_fit_samples=64)
+    trainer = SACTrainer(config, tmp_path / "run", progress=False)
+    trainer.train()
+    optimised = {id(p) for g in trainer.optimizer.param_groups for p in g["params"]}
+    heads = trainer.loss.qvalue_network_params.values(True, True)
+    assert not any(id(p) in optimised for p in heads)
+    storage = trainer.replay_buffer.storage
+    recent = storage[torch.arange(700, 800) % 500]["state"]
+    older = storage[torch.arange(300, 700) % 500]["state"]
+    drawn = trainer._recent_frames()["state"]
+
+    def found(rows, among):
+        return (rows[:, None, :] == among[None]).all(-1).any(1)
+
+    assert bool(found(drawn, recent).all()) and not bool(found(drawn, older).any())
+    logged = read_scalar(tmp_path / "run", "train/fit_residual_rms")
+    assert len(logged) > 0 and all(math.isfinite(v) for _, v in logged)
 
 
 def test_target_critic_moves_every_target_update_every_updates(tmp_path):

@@ -190,46 +190,116 @@ class SpectralSACLoss(SACLoss):
         in_key = self.qvalue_network.in_keys[0]
         self._in_keys = sorted(set(self._in_keys) | {in_key, ("next", in_key)}, key=str)
 
+    @torch.no_grad()
+    def soft_target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The soft Bellman target ``y`` of the module docstring, ``[B]``, without a graph:
+        ``a' ~ pi(. | s')`` drawn with ``torch.randn``, the target critic's minimum over the
+        heads (clipped at ``value_max``), ``gamma ** k`` with n-step returns."""
+        keys = self.tensor_keys
+        if tensordict.ndim != 1:
+            tensordict = tensordict.reshape(-1)
+        batch = tensordict.batch_size[0]
+        reward = tensordict.get(("next", keys.reward)).reshape(batch)
+        terminated = tensordict.get(("next", keys.terminated)).reshape(batch)
+        action = tensordict.get(keys.action)
+        next_x = tensordict.get(("next", self.qvalue_network.in_keys[0]))
+        loc, scale = self._actor_net(tensordict.get(("next", self.actor_network.in_keys[0])))
+        noise_next = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device)
+        next_action, next_log_prob = tanh_normal_rsample(
+            loc, scale, self.action_low, self.action_high, noise_next
+        )
+        next_q = self.qvalue_network.module.values(
+            next_x,
+            next_action.to(action.dtype),
+            self.target_qvalue_network_params.get("module"),
+        ).min(0)[0]
+        if self.value_max is not None:
+            next_q = next_q.clamp_max(self.value_max)
+        next_value = next_q - self._alpha * next_log_prob
+        gamma = self.value_estimator.gamma
+        # n-step returns (TorchRL's MultiStep: the reward is the discounted sum up to the
+        # bootstrap state, k steps ahead): gamma ** k, as TorchRL's TD0Estimator
+        steps = tensordict.get(self.value_estimator.tensor_keys.steps_to_next_obs, None)
+        if steps is not None:
+            gamma = gamma ** steps.reshape(batch).to(reward.dtype)
+        return reward + gamma * (~terminated).to(reward.dtype) * next_value
+
+    @torch.no_grad()
+    def fit_critic(self, tensordict: TensorDictBase, ridge: float) -> dict[str, float]:
+        r"""Sets the critic's heads to the least-squares fit of the soft Bellman targets.
+
+        LSPE's regression step (Algorithm 1, eq. ``projected_least_square``; the same ridge
+        regression as :class:`~sdec_trl.losses.LSPELoss`) with SAC's soft target: with
+        ``y_i`` from :meth:`soft_target` (the target critic ``w_t``), each head ``j`` becomes
+
+        .. math::
+
+            (w_j, b_j) = \arg\min_{w, b}\ \mathrm{mean}_i \big(\bar\psi_j(s_i, a_i)^\top w
+            + b - (y_i - c\, r_i) / \gamma\big)^2 + \lambda \|w\|^2,
+
+        in float64, the bias unpenalised, ``bar psi_j`` head ``j``'s (normalised, scaled)
+        features. Shared features (``heads = 1``) give every head the same fit. Called on
+        samples of the current policy's recent data, it evaluates that policy as Algorithm 1
+        does, where an SGD fit over the whole replay buffer settles on the off-policy fixed
+        point (benchmarks/RESULTS.md, issue 11, finding 20).
+
+        Args:
+            tensordict: samples with this loss's :attr:`in_keys`.
+            ridge: ``lambda >= 0``.
+
+        Returns:
+            ``{"fit_residual_rms": ...}``: the root-mean-square of ``Q_j(s, a) - y`` after the
+            fit, the worst head.
+        """
+        check_nonnegative("ridge", ridge)
+        critic = self.qvalue_network.module
+        if not hasattr(critic, "set_head_weights"):
+            raise ValueError(
+                f"fit_critic needs a SpectralCritic (linear heads), got {type(critic).__name__}."
+            )
+        if tensordict.ndim != 1:
+            tensordict = tensordict.reshape(-1)
+        target = self.soft_target(tensordict)
+        psi, scaled_reward = critic.embed(
+            tensordict.get(self.qvalue_network.in_keys[0]), tensordict.get(self.tensor_keys.action)
+        )
+        f64 = torch.float64
+        z = ((target - scaled_reward) / critic.discount).to(f64)  # [n]
+        n = psi.shape[0]
+        params = self.qvalue_network_params.get("module")
+        num_heads = params.get(("head", "weight")).shape[0]
+        blocks = psi.to(f64).reshape(n, critic.heads, -1).transpose(0, 1)  # [heads, n, k]
+        mean_psi, mean_z = blocks.mean(1, keepdim=True), z.mean()
+        centred = blocks - mean_psi
+        k = blocks.shape[-1]
+        gram = centred.transpose(1, 2) @ centred / n
+        gram = gram + ridge * torch.eye(k, dtype=f64, device=gram.device)
+        rhs = centred.transpose(1, 2) @ (z - mean_z).unsqueeze(-1) / n  # [heads, k, 1]
+        weight = torch.linalg.solve(gram, rhs).squeeze(-1)  # [heads, k]
+        bias = mean_z - (mean_psi.squeeze(1) * weight).sum(-1, keepdim=True)  # [heads, 1]
+        if critic.heads == 1:
+            weight, bias = weight.expand(num_heads, -1), bias.expand(num_heads, -1)
+        critic.set_head_weights(params, weight, bias)
+        q = critic.values(
+            tensordict.get(self.qvalue_network.in_keys[0]),
+            tensordict.get(self.tensor_keys.action),
+            params,
+        )
+        return {"fit_residual_rms": float((q - target).pow(2).mean(-1).sqrt().max())}
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
         if tensordict.ndim != 1:
             tensordict = tensordict.reshape(-1)
         critic = self.qvalue_network.module
-        in_key = self.qvalue_network.in_keys[0]
-        action_key = keys.action
-        obs_key = self.actor_network.in_keys[0]
-        batch = tensordict.batch_size[0]
-
-        obs = tensordict.get(obs_key)
-        next_obs = tensordict.get(("next", obs_key))
-        x, next_x = tensordict.get(in_key), tensordict.get(("next", in_key))
-        action = tensordict.get(action_key)
-        reward = tensordict.get(("next", keys.reward)).reshape(batch)
-        terminated = tensordict.get(("next", keys.terminated)).reshape(batch)
+        obs = tensordict.get(self.actor_network.in_keys[0])
+        x = tensordict.get(self.qvalue_network.in_keys[0])
+        action = tensordict.get(keys.action)
 
         low, high = self.action_low, self.action_high
         alpha = self._alpha
-        # soft Bellman target: a' ~ pi(. | s') and the target critic, without a graph (the
-        # noise is drawn in SACLoss's order: s' first, then s)
-        with torch.no_grad():
-            loc, scale = self._actor_net(next_obs)
-            noise_next = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device)
-            next_action, next_log_prob = tanh_normal_rsample(loc, scale, low, high, noise_next)
-            next_q = critic.values(
-                next_x,
-                next_action.to(action.dtype),
-                self.target_qvalue_network_params.get("module"),
-            ).min(0)[0]
-            if self.value_max is not None:
-                next_q = next_q.clamp_max(self.value_max)
-            next_value = next_q - alpha * next_log_prob
-            gamma = self.value_estimator.gamma
-            # n-step returns (TorchRL's MultiStep: the reward is the discounted sum up to the
-            # bootstrap state, k steps ahead): gamma ** k, as TorchRL's TD0Estimator
-            steps = tensordict.get(self.value_estimator.tensor_keys.steps_to_next_obs, None)
-            if steps is not None:
-                gamma = gamma ** steps.reshape(batch).to(reward.dtype)
-            target = reward + gamma * (~terminated).to(reward.dtype) * next_value
+        # soft Bellman target (the noise is drawn in SACLoss's order: s' first, then s)
+        target = self.soft_target(tensordict)
 
         # critic loss on the logged actions (sum over heads, mean over the batch)
         params = self.qvalue_network_params.get("module")

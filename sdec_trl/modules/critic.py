@@ -183,6 +183,26 @@ class SpectralCritic(nn.Module):
             weight = weight * self.scale
         return weight, bias
 
+    @torch.no_grad()
+    def set_head_weights(
+        self, params: TensorDictBase, weight: torch.Tensor, bias: torch.Tensor
+    ) -> None:
+        """Writes heads given as :meth:`_head_weights` returns them (``w * g * scale``
+        ``[N, m]``, ``b`` ``[N, 1]``) into the stacked ``params`` in place: the gain and the
+        scale are divided out of ``w`` (the gain is left as it is)."""
+        target_weight = params.get(("head", "weight"))  # [N, 1, m]
+        target_bias = params.get(("head", "bias"))  # [N, 1]
+        if weight.shape != (target_weight.shape[0], target_weight.shape[-1]):
+            raise ValueError(
+                f"weight must have shape {(target_weight.shape[0], target_weight.shape[-1])}, "
+                f"got {tuple(weight.shape)}."
+            )
+        fold = weight.new_full((weight.shape[-1],), self.scale)
+        if self.normalize:
+            fold = fold * params.get("gain").to(weight.dtype)
+        target_weight.copy_((weight / fold).unsqueeze(1).to(target_weight.dtype))
+        target_bias.copy_(bias.reshape(target_bias.shape).to(target_bias.dtype))
+
     def values(
         self, state: torch.Tensor, action: torch.Tensor, params: TensorDictBase
     ) -> torch.Tensor:

@@ -292,6 +292,21 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             checks no over-estimation. Random features only.
         critic_ridge: ridge ``lambda`` on the spectral critic's head weights, added to the
             critic loss (:class:`~sdec_trl.losses.SpectralSACLoss`); 0 = none. Not for the MLP.
+        critic_fit: how the spectral critic's heads learn: ``"sgd"`` (Adam on the soft
+            Bellman loss over replay minibatches, SAC's) or ``"lstsq"``: after every round of
+            updates each head is set to the ridge least-squares fit of the soft Bellman
+            targets (:meth:`~sdec_trl.losses.SpectralSACLoss.fit_critic`, LSPE's regression
+            step of Algorithm 1) on ``critic_fit_samples`` draws from the last
+            ``critic_window`` frames, i.e. an evaluation of the current policy on its own
+            recent data; the actor and the temperature still take SAC's gradient steps. On
+            the linear-quadratic check of issue 11 (item 4) this makes the policy as precise
+            as LQR near the goal where SGD leaves an offset; on the swing-ups, whose values
+            span hundreds, recent data do not cover the value and it fails
+            (benchmarks/RESULTS.md, finding 20). Spectral critics only.
+        critic_window: ``"lstsq"``: the fit's data, the latest frames.
+        critic_fit_samples: ``"lstsq"``: draws (with replacement) from the window per fit.
+        critic_fit_ridge: ``"lstsq"``: the ridge ``lambda`` on the head weights over the
+            (normalised, scaled) features of the mean-squared regression.
         value_cap: clip the target critic's next-state value at the largest discounted return
             the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (``reward_scale *
             reward_max`` for a negative bound where episodes can end; 0 for the built-in
@@ -340,6 +355,10 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     num_critics: int = 2
     independent_heads: bool = False
     critic_ridge: float = 0.0
+    critic_fit: str = "sgd"
+    critic_window: int = 5_000
+    critic_fit_samples: int = 8_192
+    critic_fit_ridge: float = 0.003
     value_cap: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -374,7 +393,17 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
                 "critic_ridge is a ridge on the spectral critic's linear heads; the MLP critic "
                 f"has none (features='mlp'), got critic_ridge={self.critic_ridge}."
             )
+        if self.critic_fit not in ("sgd", "lstsq"):
+            raise ValueError(f"critic_fit must be 'sgd' or 'lstsq', got {self.critic_fit!r}.")
+        if self.critic_fit == "lstsq" and self.features == "mlp":
+            raise ValueError(
+                "critic_fit='lstsq' solves the spectral critic's linear heads; the MLP critic "
+                "(features='mlp') has none: use critic_fit='sgd'."
+            )
+        check_nonnegative("critic_fit_ridge", self.critic_fit_ridge)
         for name in (
+            "critic_window",
+            "critic_fit_samples",
             "num_critics",
             "target_update_every",
             "n_steps",

@@ -130,6 +130,8 @@ class SACTrainer(RoundsTrainer):
             {"params": _trainable(loss.qvalue_network_params), "lr": cfg.critic_lr},
             {"params": [loss.log_alpha], "lr": cfg.alpha_lr},
         ]
+        if cfg.critic_fit == "lstsq":  # the heads are solved after each round (fit_critic)
+            del groups[1]
         self.optimizer = torch.optim.Adam(groups, fused=device.type in ("cpu", "cuda"))
         # no batch_size here: each round draws all its minibatches at once (see train_round)
         self.replay_buffer = TensorDictReplayBuffer(
@@ -203,6 +205,9 @@ class SACTrainer(RoundsTrainer):
             )
         self.collector.update_policy_weights_()
         metrics = {f"train/{k}": float(v) for k, v in zip(_TERMS, terms.mean(0))}
+        if cfg.critic_fit == "lstsq":
+            fit = self.loss.fit_critic(self._recent_frames(), cfg.critic_fit_ridge)
+            metrics.update({f"train/{k}": v for k, v in fit.items()})
         metrics["train/updates"] = float(self.num_updates)
         reward_key = ("next", "original_reward" if cfg.n_steps > 1 else "reward")
         metrics["train/reward_mean"] = float(samples[-1].get(reward_key).mean())
@@ -211,6 +216,16 @@ class SACTrainer(RoundsTrainer):
             coverage = self.critic.module.features.coverage(last.get("state"), last.get("action"))
             metrics.update({f"diag/{k}": v for k, v in coverage.items()})
         return metrics
+
+    def _recent_frames(self):
+        """``critic_fit_samples`` draws, with replacement, from the last ``critic_window``
+        frames of the replay buffer (every collected frame is stored in order, so frame ``t``
+        lies at ``t mod buffer_size``)."""
+        cfg, stored = self.config, len(self.replay_buffer)
+        window = min(cfg.critic_window, stored)
+        offsets = torch.randint(window, (cfg.critic_fit_samples,))
+        index = (self.frames - window + offsets) % cfg.buffer_size
+        return self.replay_buffer.storage[index].select(*self._in_keys)
 
     def algo_state_dict(self) -> dict[str, Any]:
         return {
