@@ -23,6 +23,7 @@ import tempfile
 import time
 
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from sdec_trl import ControlSystem, make_env
 from sdec_trl.baselines import make_controller
@@ -91,6 +92,17 @@ def action_at_goal(actor, system) -> float:
     return float(at_goal.flatten()[0])
 
 
+def settled_state(policy, make_task, seed: int = EVAL_SEED) -> list[float]:
+    """Where the closed loop comes to rest: the mean state after the horizon, noise-free
+    (``make_task(0)``), deterministic policy, from the 50 evaluation starts (a steady-state
+    offset shows here; LQR's is the goal, 0)."""
+    system = make_task(0.0)
+    env = make_env(system, num_envs=50, seed=seed)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        last = env.rollout(system.horizon, policy)["next", "state"][:, -1]
+    return [round(float(v), 4) for v in last.mean(0)]
+
+
 #: the model-based references of each task (controller, options)
 REFERENCES = {
     "lq": [("lqr", {})],
@@ -116,16 +128,16 @@ def main() -> None:
     parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    if args.task == "lq":
-        system = double_integrator(0.5 if args.sigma is None else args.sigma)
-    else:
-        system = pendulum_balance(1.0 if args.sigma is None else args.sigma)
+    make_task = double_integrator if args.task == "lq" else pendulum_balance
+    system = make_task((0.5 if args.task == "lq" else 1.0) if args.sigma is None else args.sigma)
     lqr = None
     for name, options in REFERENCES[args.task]:
         t0 = time.time()
         policy = make_controller(name, system, **options)
         result = evaluate_policy(policy, system, seed=args.eval_seed)
         line = f"{name}: {result.mean:.4f} +- {result.std:.4f} ({time.time() - t0:.0f} s)"
+        if name != "dp":  # (the grid policy is indexed by the episode step of its own env)
+            line += f"; settles at {settled_state(policy, make_task, args.eval_seed)}"
         if name == "lqr":
             lqr = result
             with torch.no_grad():
@@ -146,12 +158,13 @@ def main() -> None:
             trainer = SACTrainer(config, tmp, system=system, progress=False)
             summary = trainer.train()
             at_goal = action_at_goal(trainer.actor, system)
+            settled = settled_state(trainer.actor, make_task, args.eval_seed)
         curve = ", ".join(f"{e['mean']:.3f}" for e in summary["evaluations"])
         final = summary["final_return_mean"]
         line = (
             f"SDEC-SAC {args.features} seed {seed}: last {final:.4f} (LQR ratio "
             f"{final / lqr.mean:.3f}); curve {curve}; action at the goal {at_goal:+.4f} "
-            f"(LQR: 0); {time.time() - t0:.0f} s"
+            f"(LQR: 0); settles at {settled}; {time.time() - t0:.0f} s"
         )
         if summary["best"] is not None:
             best = summary["best"]

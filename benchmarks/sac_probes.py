@@ -18,6 +18,10 @@ never on the protocol's, and prints the evaluation returns:
   on ``--samples`` draws from the last ``--recent`` frames (default: the whole buffer): LSPE's
   critic step (Algorithm 1) inside SAC. At the end the critic-greedy policy (201 actions) is
   evaluated beside the actor; ``lstsq-ema`` adds the EMAs of ``ema``;
+- ``lstsq-after``: the recipe's SGD critic until ``--switch`` frames, then the least-squares
+  fit of ``lstsq`` (``critic_fit_after``) (a fine-tuning of the precision near the goal once the policy reaches it;
+  ``--run-dir`` and ``--resume`` continue one run from its checkpoint, so both branches can
+  start from the same one);
 - ``sgd``: the recipe itself, unchanged (the baseline of ``lstsq``).
 
 ``--system lq`` is the linear-quadratic problem of ``benchmarks/lq_precision.py`` (LQR optimal;
@@ -140,7 +144,9 @@ def saturation(run: str, eval_seed: int, ks=(1.0, 1.05, 1.1, 1.25, 1.5, 2.0)) ->
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--probe", choices=["resets", "ema", "lstsq", "lstsq-ema", "sgd"])
+    parser.add_argument(
+        "--probe", choices=["resets", "ema", "lstsq", "lstsq-ema", "lstsq-after", "sgd"]
+    )
     parser.add_argument("--saturation", metavar="RUN", help="the action-bound probe of a run")
     parser.add_argument("--system", default="pendulum")
     parser.add_argument("--sigma", type=float, default=0.0)
@@ -156,6 +162,9 @@ def main() -> None:
     parser.add_argument(
         "--recent", type=int, default=None, help="lstsq: fit on the last N frames only"
     )
+    parser.add_argument("--switch", type=int, default=0, help="lstsq-after: frames of SGD first")
+    parser.add_argument("--run-dir", default=None, help="keep the run here (one seed)")
+    parser.add_argument("--resume", action="store_true", help="resume the run in --run-dir")
     parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -165,19 +174,21 @@ def main() -> None:
     if args.probe is None:
         parser.error("give --probe or --saturation RUN")
     extra = {}
-    if args.probe in ("lstsq", "lstsq-ema"):  # the library's critic_fit="lstsq"
+    if args.probe in ("lstsq", "lstsq-ema", "lstsq-after"):  # the library's critic_fit="lstsq"
         window = 10**9 if args.recent is None else args.recent  # None: the whole buffer
         extra = {
-            "critic_fit": "lstsq",
             "critic_window": window,
             "critic_fit_samples": args.samples,
             "critic_fit_ridge": args.ridge,
+            "critic_fit": "lstsq",
+            "critic_fit_after": args.switch if args.probe == "lstsq-after" else 0,
         }
     trainer_class = {
         "resets": type("Probe", (ResetsTrainer,), {"reset_probability": args.reset_probability}),
         "ema": type("Probe", (EMATrainer,), {"halflives": tuple(args.halflives)}),
         "lstsq": SACTrainer,
         "lstsq-ema": type("Probe", (EMATrainer,), {"halflives": tuple(args.halflives)}),
+        "lstsq-after": SACTrainer,
         "sgd": SACTrainer,
     }[args.probe]
     extra.update({k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)})
@@ -200,7 +211,8 @@ def main() -> None:
         t0 = time.time()
         with tempfile.TemporaryDirectory() as tmp:
             kwargs = {} if system is None else {"system": system}
-            trainer = trainer_class(config, tmp, progress=False, **kwargs)
+            run_dir = args.run_dir or tmp
+            trainer = trainer_class(config, run_dir, progress=False, resume=args.resume, **kwargs)
             summary = trainer.train()
             curve = ", ".join(f"{e['mean']:.3f}" for e in summary["evaluations"])
             line = f"{args.probe} {args.system} sigma {args.sigma:g} seed {seed}: {curve}"
@@ -215,7 +227,7 @@ def main() -> None:
                 for frames, row in trainer.rows.items():
                     cells = " | ".join(" ".join(f"{v:.2f}" for v in row[s]) for s in sorted(row))
                     line += f"\n  {frames}: {cells} (seeds {sorted(row)})"
-            if args.probe in ("lstsq", "lstsq-ema", "sgd") and system is not None:
+            if args.probe in ("lstsq", "lstsq-ema", "lstsq-after", "sgd") and system is not None:
                 critic = trainer.loss.qvalue_network.module
                 params = trainer.loss.qvalue_network_params.get("module")
                 greedy = critic_greedy_policy(critic, params, system, 201)

@@ -141,15 +141,28 @@ def test_non_finite_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp
 
 
 def test_the_least_squares_critic_fits_the_last_window_of_frames(tmp_path):
-    """critic_fit="lstsq": the heads leave the optimizer, every round's fit draws from the last
-    critic_window frames only (here the last round's 100, the buffer wrapped: 800 frames in
-    500 slots), and the heads are what fit_critic solved."""
-    config = tiny(critic_fit="lstsq", critic_window=100, buffer_size=500, critic_fit_samples=64)
+    """critic_fit="lstsq": the heads take SGD steps until critic_fit_after frames, then none
+    (the critic's learning rate 0: only the fit moves them), and every round's fit draws from
+    the last critic_window frames only (here the last round's 100, the buffer wrapped: 800
+    frames in 500 slots)."""
+    config = tiny(
+        critic_fit="lstsq",
+        critic_fit_after=400,
+        critic_window=100,
+        buffer_size=500,
+        critic_fit_samples=64,
+    )
     trainer = SACTrainer(config, tmp_path / "run", progress=False)
     trainer.train()
-    optimised = {id(p) for g in trainer.optimizer.param_groups for p in g["params"]}
-    heads = trainer.loss.qvalue_network_params.values(True, True)
-    assert not any(id(p) in optimised for p in heads)
+    assert trainer.optimizer.param_groups[1]["lr"] == 0.0
+    batch = trainer.replay_buffer.sample(32).select(*trainer._in_keys)
+    heads = trainer.loss.qvalue_network_params.clone()
+    trainer._update(batch)  # a gradient step moves the actor, not the heads
+    for key, value in heads.items(True, True):
+        assert torch.equal(value, trainer.loss.qvalue_network_params[key]), key
+    fitted = read_scalar(tmp_path / "run", "train/fit_residual_rms")
+    assert fitted and min(step for step, _ in fitted) > 400  # SGD before critic_fit_after
+    assert all(math.isfinite(v) for _, v in fitted)
     storage = trainer.replay_buffer.storage
     recent = storage[torch.arange(700, 800) % 500]["state"]
     older = storage[torch.arange(300, 700) % 500]["state"]
@@ -159,8 +172,6 @@ def test_the_least_squares_critic_fits_the_last_window_of_frames(tmp_path):
         return (rows[:, None, :] == among[None]).all(-1).any(1)
 
     assert bool(found(drawn, recent).all()) and not bool(found(drawn, older).any())
-    logged = read_scalar(tmp_path / "run", "train/fit_residual_rms")
-    assert len(logged) > 0 and all(math.isfinite(v) for _, v in logged)
 
 
 def test_target_critic_moves_every_target_update_every_updates(tmp_path):

@@ -303,6 +303,10 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             as LQR near the goal where SGD leaves an offset; on the swing-ups, whose values
             span hundreds, recent data do not cover the value and it fails
             (benchmarks/RESULTS.md, finding 20). Spectral critics only.
+        critic_fit_after: ``"lstsq"``: frames of the SGD critic before the least-squares fit
+            takes over (0: from the start). SGD learns the task's whole value first and the fit
+            then makes the policy precise where it goes: on the pendubot, 20,000 frames then
+            the fit reach (finding 21).
         critic_window: ``"lstsq"``: the fit's data, the latest frames.
         critic_fit_samples: ``"lstsq"``: draws (with replacement) from the window per fit.
         critic_fit_ridge: ``"lstsq"``: the ridge ``lambda`` on the head weights over the
@@ -356,6 +360,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     independent_heads: bool = False
     critic_ridge: float = 0.0
     critic_fit: str = "sgd"
+    critic_fit_after: int = 0
     critic_window: int = 5_000
     critic_fit_samples: int = 8_192
     critic_fit_ridge: float = 0.003
@@ -401,6 +406,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
                 "(features='mlp') has none: use critic_fit='sgd'."
             )
         check_nonnegative("critic_fit_ridge", self.critic_fit_ridge)
+        check_int("critic_fit_after", self.critic_fit_after, 0)
         for name in (
             "critic_window",
             "critic_fit_samples",

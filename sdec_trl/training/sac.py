@@ -130,8 +130,6 @@ class SACTrainer(RoundsTrainer):
             {"params": _trainable(loss.qvalue_network_params), "lr": cfg.critic_lr},
             {"params": [loss.log_alpha], "lr": cfg.alpha_lr},
         ]
-        if cfg.critic_fit == "lstsq":  # the heads are solved after each round (fit_critic)
-            del groups[1]
         self.optimizer = torch.optim.Adam(groups, fused=device.type in ("cpu", "cuda"))
         # no batch_size here: each round draws all its minibatches at once (see train_round)
         self.replay_buffer = TensorDictReplayBuffer(
@@ -181,6 +179,10 @@ class SACTrainer(RoundsTrainer):
         batch = next(self._batches)
         frames = batch.numel()
         self.frames += frames
+        # critic_fit="lstsq": from critic_fit_after frames on, the heads are solved after each
+        # round (fit_critic) and take no gradient step (Adam with learning rate 0 leaves them)
+        fitting = cfg.critic_fit == "lstsq" and self.frames > cfg.critic_fit_after
+        self.optimizer.param_groups[1]["lr"] = 0.0 if fitting else cfg.critic_lr
         self.replay_buffer.extend(batch.reshape(-1))
         if self.frames <= self.warmup_frames or len(self.replay_buffer) < cfg.batch_size:
             return {}
@@ -205,7 +207,7 @@ class SACTrainer(RoundsTrainer):
             )
         self.collector.update_policy_weights_()
         metrics = {f"train/{k}": float(v) for k, v in zip(_TERMS, terms.mean(0))}
-        if cfg.critic_fit == "lstsq":
+        if fitting:
             fit = self.loss.fit_critic(self._recent_frames(), cfg.critic_fit_ridge)
             metrics.update({f"train/{k}": v for k, v in fit.items()})
         metrics["train/updates"] = float(self.num_updates)
