@@ -47,12 +47,18 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # the bound of a cost) stops the slides that remained: on validation starts at 30k
         # steps -181.7 -> -15.5 and -12.9 -> -8.6 (sigma 0, seeds 1, 2), -16.2 -> -13.1
         # (sigma 1), Nystrom -15.2 -> -14.5, and no collapse to 60k (finding 14)
+        # random features: after 20,000 frames of the SGD critic, its heads solved by least
+        # squares on the last 5,000 frames after every round (critic_fit="lstsq"): at 50k
+        # steps, chosen on validation starts (--eval-seed 7, --validation-seed 8, seeds 3,
+        # 4, sigma 0) -6.96 / -7.74 against the SGD critic's -12.93 / -9.26 (finding 21)
         "pendubot": {
             "rff": {
                 "terminate": True,
                 "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0),
                 "independent_heads": True,
                 "value_cap": True,
+                "critic_fit": "lstsq",
+                "critic_fit_after": 20_000,
             },
             "nystrom": {
                 "terminate": True,
