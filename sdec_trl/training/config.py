@@ -299,14 +299,14 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             step of Algorithm 1) on ``critic_fit_samples`` draws from the last
             ``critic_window`` frames, i.e. an evaluation of the current policy on its own
             recent data; the actor and the temperature still take SAC's gradient steps. On
-            the linear-quadratic check of issue 11 (item 4) this makes the policy as precise
-            as LQR near the goal where SGD leaves an offset; on the swing-ups, whose values
-            span hundreds, recent data do not cover the value and it fails
-            (benchmarks/RESULTS.md, finding 20). Spectral critics only.
+            the linear-quadratic check of issue 11 (item 4) it makes the policy as precise as
+            LQR near the goal, where SGD leaves an offset; from the start of a swing-up, whose
+            values span hundreds, recent data do not cover the value and it fails (the
+            pendulum, the pendubot, the drone: benchmarks/RESULTS.md, findings 20 and 21).
+            Spectral critics only.
         critic_fit_after: ``"lstsq"``: frames of the SGD critic before the least-squares fit
-            takes over (0: from the start). SGD learns the task's whole value first and the fit
-            then makes the policy precise where it goes: on the pendubot, 20,000 frames then
-            the fit reach (finding 21).
+            takes over (0: from the start): SGD learns the task's whole value, then the fit
+            evaluates the policy where it goes. The pendubot's recipe (20,000; finding 21).
         critic_window: ``"lstsq"``: the fit's data, the latest frames.
         critic_fit_samples: ``"lstsq"``: draws (with replacement) from the window per fit.
         critic_fit_ridge: ``"lstsq"``: the ridge ``lambda`` on the head weights over the
