@@ -199,14 +199,14 @@ def main() -> None:
     for seed in args.seeds:
         config = make_config(
             "sac",
-            features="rff",
+            features=extra.get("features", "rff"),
             seed=seed,
             total_steps=args.steps,
             eval_every=args.eval_every,
             validation_seed=args.validation_seed,
             threads=1,
             **names,
-            **extra,
+            **{k: v for k, v in extra.items() if k != "features"},
         )
         t0 = time.time()
         with tempfile.TemporaryDirectory() as tmp:

@@ -29,14 +29,14 @@ def batch(n_steps=8):
     return data
 
 
-def spectral_loss(kind="rff", normalize=False, m=32, **kw):
+def spectral_loss(kind="rff", normalize=False, m=32, heads=1, **kw):
     system = ENV.system
     if kind == "rff":
         feats = RandomFourierFeatures(system, m, seed=0)
     else:
         feats = NystromFeatures(system, m, num_landmarks=2 * m, seed=0)
     critic = TensorDictModule(
-        SpectralCritic(feats, normalize=normalize, scale=3.0 if normalize else 1.0),
+        SpectralCritic(feats, normalize=normalize, scale=3.0 if normalize else 1.0, heads=heads),
         in_keys=["state", "action"],
         out_keys=["state_action_value"],
     )
@@ -377,13 +377,9 @@ def test_deepcopy_trains_its_own_parameters():
 def test_independent_heads_read_their_own_feature_block():
     system = ENV.system
     m = 16
-    feats = RandomFourierFeatures(system, 2 * m, seed=0)
-    critic = SpectralCritic(feats, normalize=True, scale=3.0, heads=2)
-    module = TensorDictModule(critic, ["state", "action"], ["state_action_value"])
-    torch.manual_seed(2)
-    loss = SpectralSACLoss(make_actor(system, hidden=(32, 32)), module)
-    loss.make_value_estimator(gamma=0.97)
-    SoftUpdate(loss, tau=0.01)
+    loss = spectral_loss("rff", normalize=True, m=2 * m, heads=2)
+    critic = loss.qvalue_network.module
+    feats = critic.features
     td = batch()
     params = loss.qvalue_network_params["module"]
     joint = critic.ensemble_forward(td["state"], td["action"], params)  # [2, B, 1]
@@ -537,26 +533,12 @@ def test_value_cap_of_the_config_is_the_scaled_reward_bound_over_one_minus_gamma
         make_sac_components(config, shifted)
 
 
-def _independent_heads_loss(m=16):
-    feats = RandomFourierFeatures(ENV.system, 2 * m, seed=0)
-    module = TensorDictModule(
-        SpectralCritic(feats, normalize=True, scale=3.0, heads=2),
-        ["state", "action"],
-        ["state_action_value"],
-    )
-    torch.manual_seed(2)
-    loss = SpectralSACLoss(make_actor(ENV.system, hidden=(32, 32)), module)
-    loss.make_value_estimator(gamma=0.97)
-    SoftUpdate(loss, tau=0.01)
-    return loss
-
-
 @pytest.mark.parametrize(
     "make",
     [
         lambda: spectral_loss("rff"),
         lambda: spectral_loss("nystrom", normalize=True),
-        _independent_heads_loss,
+        lambda: spectral_loss("rff", normalize=True, heads=2),
     ],
     ids=["rff", "nystrom-normalised", "independent-heads"],
 )
