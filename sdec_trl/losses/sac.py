@@ -260,9 +260,11 @@ class SpectralSACLoss(SACLoss):
         if tensordict.ndim != 1:
             tensordict = tensordict.reshape(-1)
         target = self.soft_target(tensordict)
-        psi, scaled_reward = critic.embed(
-            tensordict.get(self.qvalue_network.in_keys[0]), tensordict.get(self.tensor_keys.action)
+        x, action = (
+            tensordict.get(self.qvalue_network.in_keys[0]),
+            tensordict.get(self.tensor_keys.action),
         )
+        psi, scaled_reward = critic.embed(x, action)
         f64 = torch.float64
         z = ((target - scaled_reward) / critic.discount).to(f64)  # [n]
         n = psi.shape[0]
@@ -280,11 +282,7 @@ class SpectralSACLoss(SACLoss):
         if critic.heads == 1:
             weight, bias = weight.expand(num_heads, -1), bias.expand(num_heads, -1)
         critic.set_head_weights(params, weight, bias)
-        q = critic.values(
-            tensordict.get(self.qvalue_network.in_keys[0]),
-            tensordict.get(self.tensor_keys.action),
-            params,
-        )
+        q = critic.head_values(psi, scaled_reward, params)  # the fitted heads on the same features
         return {"fit_residual_rms": float((q - target).pow(2).mean(-1).sqrt().max())}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
