@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from sdec_trl import make_env
-from sdec_trl.losses import SpectralSACLoss
+from sdec_trl.losses import SpectralSACLoss, centred_ridge_fit
 from sdec_trl.modules import (
     MLPCritic,
     SpectralCritic,
@@ -591,16 +591,83 @@ def test_fit_critic_is_the_ridge_least_squares_fit_of_the_soft_targets(make):
         assert objective(weight[0].double() + step.double()) > best
 
 
+@pytest.mark.parametrize("make", [spectral_loss, lambda: spectral_loss(heads=2)])
+def test_fit_critic_anchored_at_the_heads_keeps_them_under_a_large_ridge(make):
+    """anchor="heads": under a ridge that dwarfs the data every head keeps its own weights
+    (the twin heads stay different, where the plain ridge sends both to zero) and only the
+    unpenalised bias moves to the targets' level."""
+    loss = make()
+    critic = loss.qvalue_network.module
+    params = loss.qvalue_network_params["module"]
+    torch.nn.init.normal_(params["head", "weight"])
+    before = critic._head_weights(params)[0].detach().clone()
+    assert not torch.allclose(before[0], before[1])
+    data = batch(25)
+    torch.manual_seed(0)
+    loss.fit_critic(data, ridge=1e9, anchor="heads")
+    after, bias = (t.detach() for t in critic._head_weights(params))
+    torch.testing.assert_close(after, before, rtol=1e-5, atol=1e-6)
+    psi, cr = critic.embed(data["state"], data["action"])
+    torch.manual_seed(0)
+    target = loss.soft_target(data)
+    z = (target - cr) / critic.discount
+    mean_psi = psi.mean(0).reshape(critic.heads, -1).expand(after.shape[0], -1)
+    level = z.mean() - (mean_psi * after).sum(-1)  # the bias that centres each head's fit
+    torch.testing.assert_close(bias[:, 0], level, rtol=1e-3, atol=1e-3)
+    loss.fit_critic(data, ridge=1e9)
+    assert critic._head_weights(params)[0].abs().max() < 1e-6
+
+
 def test_fit_critic_refuses_the_mlp_critic_and_a_negative_ridge():
     with pytest.raises(ValueError, match="fit_critic needs a SpectralCritic"):
         mlp_loss().fit_critic(batch(), ridge=0.1)
     with pytest.raises(ValueError, match="ridge"):
         spectral_loss().fit_critic(batch(), ridge=-1.0)
+    with pytest.raises(ValueError, match="anchor must be 'zero' or 'heads'"):
+        spectral_loss().fit_critic(batch(), ridge=1.0, anchor="prior")
     from sdec_trl.training import SACConfig
 
     with pytest.raises(ValueError, match="critic_fit='lstsq' solves the spectral critic"):
         SACConfig(features="mlp", critic_fit="lstsq")
+    with pytest.raises(ValueError, match="critic_fit_anchor must be 'zero' or 'heads'"):
+        SACConfig(critic_fit="lstsq", critic_fit_anchor="prior")
     with pytest.raises(ValueError, match="critic_fit must be 'sgd' or 'lstsq'"):
         SACConfig(critic_fit="adam")
     with pytest.raises(ValueError, match="critic_window"):
         SACConfig(critic_fit="lstsq", critic_window=0)
+
+
+def test_centred_ridge_fit_shrinks_the_weights_and_leaves_the_bias_free():
+    """On centred, orthogonal features of variances s_i the ridge fit is w_i = s_i / (s_i +
+    lambda) w*_i (the closed form), a constant added to the targets moves only the bias, and a
+    stack of feature blocks gives one independent fit per block."""
+    n, lam = 400, 0.5
+    q, _ = torch.linalg.qr(torch.randn(n, 3, dtype=torch.float64))
+    q = q - q.mean(0)  # centred (the columns stay orthogonal to within the mean's removal)
+    q, _ = torch.linalg.qr(q)
+    variances = torch.tensor([4.0, 1.0, 0.25], dtype=torch.float64)
+    psi = q * (variances * n).sqrt()  # C^T C / n = diag(variances)
+    w_star = torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)
+    z = psi @ w_star
+    w, b = centred_ridge_fit(psi, z, lam)
+    torch.testing.assert_close(w, variances / (variances + lam) * w_star)
+    w2, b2 = centred_ridge_fit(psi, z + 7.0, lam)
+    torch.testing.assert_close(w2, w)
+    torch.testing.assert_close(b2, b + 7.0)
+    stacked, bias = centred_ridge_fit(torch.stack([psi, 2.0 * psi]), z, 0.0)
+    torch.testing.assert_close(stacked, torch.stack([w_star, w_star / 2.0]))
+    assert bias.shape == (2, 1)
+    # anchored at w0 the shrinkage is toward w0: w_i = (s_i w*_i + lambda w0_i) / (s_i + lambda),
+    # one fit per anchor row on one shared block
+    w0 = torch.tensor([[0.0, 0.0, 0.0], [2.0, 2.0, -1.0]], dtype=torch.float64)
+    anchored, anchored_bias = centred_ridge_fit(psi.unsqueeze(0), z, lam, anchor=w0)
+    expected = (variances * w_star + lam * w0) / (variances + lam)
+    torch.testing.assert_close(anchored, expected)
+    torch.testing.assert_close(anchored[0], w)
+    assert anchored_bias.shape == (2, 1)
+    with pytest.raises(ValueError, match="anchor must end with the 3 features"):
+        centred_ridge_fit(psi, z, lam, anchor=torch.zeros(4))
+    with pytest.raises(ValueError, match=r"targets must have shape \[400\]"):
+        centred_ridge_fit(psi, z[:10], lam)
+    with pytest.raises(ValueError, match="ridge"):
+        centred_ridge_fit(psi, z, -1.0)

@@ -49,7 +49,70 @@ from torchrl.objectives.utils import distance_loss
 from sdec_trl.checks import check_int, check_nonnegative, check_real
 from sdec_trl.modules.actor import tanh_normal_parts, tanh_normal_rsample
 
-__all__ = ["SpectralSACLoss"]
+__all__ = ["SpectralSACLoss", "centred_ridge_fit"]
+
+
+def centred_ridge_fit(
+    features: torch.Tensor,
+    targets: torch.Tensor,
+    ridge: float,
+    anchor: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""The ridge least-squares fit with an unpenalised bias, in float64.
+
+    .. math::
+
+        (w, b) = \arg\min_{w, b}\ \mathrm{mean}_i (\psi_i^\top w + b - z_i)^2
+        + \lambda \|w - w_0\|^2,
+
+    solved on the centred features: ``w = (C^T C / n + lambda I)^{-1} (C^T (z - z_bar) / n +
+    lambda w_0)`` with ``C = psi - psi_bar``, ``b = z_bar - psi_bar^T w``. The anchor ``w_0``
+    is zero (plain ridge) unless given: anchored at the weights it replaces, the fit keeps them
+    in the directions the data does not determine (a proximal step) instead of shrinking them
+    to zero. LSPE's regression step (Algorithm 1, eq.
+    ``projected_least_square``); :meth:`SpectralSACLoss.fit_critic` uses it per head.
+
+    Args:
+        features (Tensor): ``psi``, shape ``[*H, n, k]`` (``H`` independent fits sharing the
+            targets).
+        targets (Tensor): ``z``, shape ``[n]``.
+        ridge (float): ``lambda >= 0``.
+        anchor (Tensor, optional): ``w_0``, broadcastable to ``[*H, k]`` (e.g. ``[N, k]``
+            for ``N`` heads on one shared block ``[1, n, k]``). Defaults to zero.
+
+    Returns:
+        ``(w, b)`` in float64, shapes ``[*H, k]`` and ``[*H, 1]`` (the broadcast of the
+        features' ``H`` with the anchor's).
+
+    Examples:
+        >>> import torch
+        >>> psi = torch.randn(200, 3, dtype=torch.float64)
+        >>> w, b = centred_ridge_fit(psi, psi @ torch.tensor([1.0, -2.0, 0.5]).double() + 3.0, 0.0)
+        >>> torch.allclose(w, torch.tensor([1.0, -2.0, 0.5]).double()), round(float(b), 6)
+        (True, 3.0)
+    """
+    check_nonnegative("ridge", ridge)
+    f64 = torch.float64
+    blocks, z = features.to(f64), targets.to(f64)
+    n, k = blocks.shape[-2:]
+    if z.shape != (n,):
+        raise ValueError(
+            f"targets must have shape [{n}] (one per feature row), got {tuple(z.shape)}."
+        )
+    mean_psi, mean_z = blocks.mean(-2, keepdim=True), z.mean()
+    centred = blocks - mean_psi
+    gram = centred.transpose(-1, -2) @ centred / n
+    gram = gram + ridge * torch.eye(k, dtype=f64, device=gram.device)
+    rhs = centred.transpose(-1, -2) @ (z - mean_z).unsqueeze(-1) / n  # [*H, k, 1]
+    if anchor is not None:
+        if anchor.shape[-1] != k:
+            raise ValueError(
+                f"anchor must end with the {k} features, got shape {tuple(anchor.shape)}."
+            )
+        rhs = rhs + ridge * anchor.to(f64).unsqueeze(-1)
+    weight = torch.linalg.solve(gram, rhs).squeeze(-1)  # [*H, k]
+    bias = mean_z - (mean_psi.squeeze(-2) * weight).sum(-1, keepdim=True)  # [*H, 1]
+    return weight, bias
 
 
 class SpectralSACLoss(SACLoss):
@@ -225,7 +288,9 @@ class SpectralSACLoss(SACLoss):
         return reward + gamma * (~terminated).to(reward.dtype) * next_value
 
     @torch.no_grad()
-    def fit_critic(self, tensordict: TensorDictBase, ridge: float) -> dict[str, float]:
+    def fit_critic(
+        self, tensordict: TensorDictBase, ridge: float, anchor: str = "zero"
+    ) -> dict[str, float]:
         r"""Sets the critic's heads to the least-squares fit of the soft Bellman targets.
 
         LSPE's regression step (Algorithm 1, eq. ``projected_least_square``; the same ridge
@@ -235,9 +300,9 @@ class SpectralSACLoss(SACLoss):
         .. math::
 
             (w_j, b_j) = \arg\min_{w, b}\ \mathrm{mean}_i \big(\bar\psi_j(s_i, a_i)^\top w
-            + b - (y_i - c\, r_i) / \gamma\big)^2 + \lambda \|w\|^2,
+            + b - (y_i - c\, r_i) / \gamma\big)^2 + \lambda \|w - w_{0,j}\|^2,
 
-        in float64, the bias unpenalised, ``bar psi_j`` head ``j``'s (normalised, scaled)
+        (:func:`centred_ridge_fit`) in float64, the bias unpenalised, ``bar psi_j`` head ``j``'s (normalised, scaled)
         features. Shared features (``heads = 1``) give every head the same fit. Called on
         samples of the current policy's recent data, it evaluates that policy as Algorithm 1
         does, where an SGD fit over the whole replay buffer settles on the off-policy fixed
@@ -246,12 +311,17 @@ class SpectralSACLoss(SACLoss):
         Args:
             tensordict: samples with this loss's :attr:`in_keys`.
             ridge: ``lambda >= 0``.
+            anchor: ``w_0``: ``"zero"`` (plain ridge), or ``"heads"``, each head's current
+                weights (a proximal step: the directions the samples do not determine keep
+                what the critic had instead of shrinking to zero, and twin heads stay apart).
 
         Returns:
             ``{"fit_residual_rms": ...}``: the root-mean-square of ``Q_j(s, a) - y`` after the
             fit, the worst head.
         """
         check_nonnegative("ridge", ridge)
+        if anchor not in ("zero", "heads"):
+            raise ValueError(f"anchor must be 'zero' or 'heads', got {anchor!r}.")
         critic = self.qvalue_network.module
         if not hasattr(critic, "set_head_weights"):
             raise ValueError(
@@ -265,21 +335,14 @@ class SpectralSACLoss(SACLoss):
             tensordict.get(self.tensor_keys.action),
         )
         psi, scaled_reward = critic.embed(x, action)
-        f64 = torch.float64
-        z = ((target - scaled_reward) / critic.discount).to(f64)  # [n]
+        z = (target - scaled_reward) / critic.discount  # [n]
         n = psi.shape[0]
         params = self.qvalue_network_params.get("module")
         num_heads = params.get(("head", "weight")).shape[0]
-        blocks = psi.to(f64).reshape(n, critic.heads, -1).transpose(0, 1)  # [heads, n, k]
-        mean_psi, mean_z = blocks.mean(1, keepdim=True), z.mean()
-        centred = blocks - mean_psi
-        k = blocks.shape[-1]
-        gram = centred.transpose(1, 2) @ centred / n
-        gram = gram + ridge * torch.eye(k, dtype=f64, device=gram.device)
-        rhs = centred.transpose(1, 2) @ (z - mean_z).unsqueeze(-1) / n  # [heads, k, 1]
-        weight = torch.linalg.solve(gram, rhs).squeeze(-1)  # [heads, k]
-        bias = mean_z - (mean_psi.squeeze(1) * weight).sum(-1, keepdim=True)  # [heads, 1]
-        if critic.heads == 1:
+        blocks = psi.reshape(n, critic.heads, -1).transpose(0, 1)  # [heads, n, k]
+        w0 = critic._head_weights(params)[0] if anchor == "heads" else None  # [N, k]
+        weight, bias = centred_ridge_fit(blocks, z, ridge, anchor=w0)
+        if critic.heads == 1 and w0 is None:
             weight, bias = weight.expand(num_heads, -1), bias.expand(num_heads, -1)
         critic.set_head_weights(params, weight, bias)
         q = critic.head_values(psi, scaled_reward, params)  # the fitted heads on the same features

@@ -311,6 +311,10 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         critic_fit_samples: ``"lstsq"``: draws (with replacement) from the window per fit.
         critic_fit_ridge: ``"lstsq"``: the ridge ``lambda`` on the head weights over the
             (normalised, scaled) features of the mean-squared regression.
+        critic_fit_anchor: ``"lstsq"``: what the ridge pulls the heads toward: ``"zero"``
+            (plain ridge) or ``"heads"``, the weights the fit replaces (a proximal step;
+            :func:`~sdec_trl.losses.centred_ridge_fit`): the directions the window does not
+            determine keep what the critic had.
         value_cap: clip the target critic's next-state value at the largest discounted return
             the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (``reward_scale *
             reward_max`` for a negative bound where episodes can end; 0 for the built-in
@@ -364,6 +368,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     critic_window: int = 5_000
     critic_fit_samples: int = 8_192
     critic_fit_ridge: float = 0.003
+    critic_fit_anchor: str = "zero"
     value_cap: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -406,6 +411,10 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
                 "(features='mlp') has none: use critic_fit='sgd'."
             )
         check_nonnegative("critic_fit_ridge", self.critic_fit_ridge)
+        if self.critic_fit_anchor not in ("zero", "heads"):
+            raise ValueError(
+                f"critic_fit_anchor must be 'zero' or 'heads', got {self.critic_fit_anchor!r}."
+            )
         check_int("critic_fit_after", self.critic_fit_after, 0)
         for name in (
             "critic_window",

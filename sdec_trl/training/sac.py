@@ -208,7 +208,9 @@ class SACTrainer(RoundsTrainer):
         self.collector.update_policy_weights_()
         metrics = {f"train/{k}": float(v) for k, v in zip(_TERMS, terms.mean(0))}
         if fitting:
-            fit = self.loss.fit_critic(self._recent_frames(), cfg.critic_fit_ridge)
+            fit = self.loss.fit_critic(
+                self._recent_frames(), cfg.critic_fit_ridge, anchor=cfg.critic_fit_anchor
+            )
             metrics.update({f"train/{k}": v for k, v in fit.items()})
         metrics["train/updates"] = float(self.num_updates)
         reward_key = ("next", "original_reward" if cfg.n_steps > 1 else "reward")
