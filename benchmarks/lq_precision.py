@@ -19,6 +19,7 @@ deployed policy is its checkpoint of best return on those starts (the library's
 """
 
 import argparse
+import functools
 import tempfile
 import time
 
@@ -42,8 +43,8 @@ def _f(s, a):
     return torch.stack([p + DT * v, v], -1)
 
 
-def _r(s, a):
-    return -(s[..., 0] ** 2 + 0.1 * s[..., 1] ** 2 + 0.5 * a[..., 0] ** 2)
+def _r(s, a, action_cost=0.5):
+    return -(s[..., 0] ** 2 + 0.1 * s[..., 1] ** 2 + action_cost * a[..., 0] ** 2)
 
 
 def _s0(batch_size, generator):
@@ -51,9 +52,13 @@ def _s0(batch_size, generator):
     return (2.0 * u - 1.0) * torch.tensor([0.4, 0.2], device=generator.device)
 
 
-def double_integrator(sigma: float = 1.0) -> ControlSystem:
+def double_integrator(sigma: float = 1.0, action_cost: float = 0.5) -> ControlSystem:
+    """The LQ task; ``action_cost`` (the weight of ``u^2``) other than 0.5 is a diagnostic
+    variant (``benchmarks/fit_precision.py``), named ``double_integrator_u<cost>``."""
+    name = "double_integrator" if action_cost == 0.5 else f"double_integrator_u{action_cost:g}"
     return ControlSystem(
-        name="double_integrator", state_dim=2, action_dim=1, dynamics=_f, reward=_r,
+        name=name, state_dim=2, action_dim=1, dynamics=_f,
+        reward=functools.partial(_r, action_cost=action_cost),
         sample_initial_state=_s0, action_low=[-1.0], action_high=[1.0],
         noise_std=[0.0, sigma * DT], horizon=100, dt=DT, gamma=0.99,
         observation_low=[-2.0, -2.0], observation_high=[2.0, 2.0],
@@ -66,14 +71,24 @@ def _balance_s0(batch_size, generator):
     return (2.0 * u - 1.0) * torch.tensor([0.3, 0.5], device=generator.device)
 
 
-def pendulum_balance(sigma: float = 1.0) -> ControlSystem:
+def _balance_r(s, a, extra_cost=0.0):
+    return pendulum.reward(s, a) - extra_cost * a[..., 0] ** 2
+
+
+def pendulum_balance(sigma: float = 1.0, action_cost: float = 0.001) -> ControlSystem:
     """The nonlinear stabilisation task: the library's pendulum (dynamics, reward, noise, torque
     bound 2) started near the top, ``theta ~ U(-0.3, 0.3)``, ``theta_dot ~ U(-0.5, 0.5)``, 100
     steps (5 s). Gravity's torque ``15 sin(theta)`` against at most ``3 * 2``: the bound binds
-    from ``|theta| > 0.41`` at rest, so the law must be right where the system is not linear."""
+    from ``|theta| > 0.41`` at rest, so the law must be right where the system is not linear.
+    ``action_cost`` other than the pendulum's 0.001 is a diagnostic variant
+    (``benchmarks/fit_precision.py``), named ``pendulum_balance_u<cost>``."""
+    name = "pendulum_balance" if action_cost == 0.001 else f"pendulum_balance_u{action_cost:g}"
+    reward = pendulum.reward
+    if action_cost != 0.001:
+        reward = functools.partial(_balance_r, extra_cost=action_cost - 0.001)
     return ControlSystem(
-        name="pendulum_balance", state_dim=2, action_dim=1, dynamics=pendulum.dynamics,
-        reward=pendulum.reward, observe=pendulum.observe, sample_initial_state=_balance_s0,
+        name=name, state_dim=2, action_dim=1, dynamics=pendulum.dynamics,
+        reward=reward, observe=pendulum.observe, sample_initial_state=_balance_s0,
         action_low=[-pendulum.MAX_TORQUE], action_high=[pendulum.MAX_TORQUE],
         noise_std=[0.0, sigma * pendulum.DT], horizon=100, dt=pendulum.DT, gamma=0.99,
         observation_low=[-1.0, -1.0, -pendulum.MAX_SPEED],

@@ -150,6 +150,10 @@ def main() -> None:
     parser.add_argument("--saturation", metavar="RUN", help="the action-bound probe of a run")
     parser.add_argument("--system", default="pendulum")
     parser.add_argument("--sigma", type=float, default=0.0)
+    parser.add_argument(
+        "--action-cost", type=float, default=None,
+        help="lq / balance: the weight of u^2 in the reward (a diagnostic variant)",
+    )  # fmt: skip
     parser.add_argument("--seeds", type=int, nargs="+", default=[1])
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--eval-every", type=int, default=5_000)
@@ -194,7 +198,9 @@ def main() -> None:
     extra.update({k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)})
     system, names = None, {"system": args.system, "sigma": args.sigma, "eval_seed": args.eval_seed}
     if args.system in ("lq", "balance"):
-        system = (double_integrator if args.system == "lq" else pendulum_balance)(args.sigma)
+        make_task = double_integrator if args.system == "lq" else pendulum_balance
+        options = {} if args.action_cost is None else {"action_cost": args.action_cost}
+        system = make_task(args.sigma, **options)
         names = {"system": system.name, "eval_seed": args.eval_seed}
     for seed in args.seeds:
         config = make_config(
