@@ -209,3 +209,24 @@ def test_builtin_systems_declare_their_rewards_costs():
         low, high = system.action_low.float(), system.action_high.float()
         action = low + (high - low) * torch.rand(256, system.action_dim)
         assert (system.reward(state, action) <= 0).all(), name
+
+
+def test_a_linearisation_under_torch_func_leaves_no_wrapper_in_the_systems_caches():
+    """The LQR's vmap-of-jacrev linearisation is often the first float64 call on a system: the
+    action-bound and angle-mask caches must not keep the transform's wrapped tensors (a later
+    deepcopy of the system, as a loss's copy does, failed: "Cannot access storage of
+    TensorWrapper")."""
+    import copy
+
+    from torch._C._functorch import is_functorch_wrapped_tensor
+
+    from sdec_trl import make_system
+    from sdec_trl.baselines.lqr import linear_quadratic_model
+
+    system = make_system("pendulum")
+    linear_quadratic_model(system)  # float64, inside torch.func transforms
+    copy.deepcopy(system)
+    clipped = system.clip_action(torch.full((2, 1), 5.0, dtype=torch.float64))
+    assert not is_functorch_wrapped_tensor(clipped) and clipped.max() == 2.0
+    error = system.state_error(torch.tensor([[7.0, 0.0]], dtype=torch.float64), system.target_state)
+    assert not is_functorch_wrapped_tensor(error)

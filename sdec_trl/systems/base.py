@@ -16,6 +16,7 @@ import operator
 from collections.abc import Callable, Sequence
 
 import torch
+from torch._C._functorch import is_functorch_wrapped_tensor
 
 from sdec_trl.checks import check_int, check_positive, check_real
 from sdec_trl.systems._math import wrap_angle
@@ -337,7 +338,11 @@ class ControlSystem:
         cached = self._bounds_cache.get(key)
         if cached is None:
             cached = (self.action_low.to(like), self.action_high.to(like))
-            self._bounds_cache[key] = cached
+            # not under a torch.func transform (the baselines' vmap of jacrev): tensors made
+            # there are the transform's wrappers, which must not leak out of it (a later call,
+            # a deepcopy of the system: "Cannot access storage of TensorWrapper")
+            if not is_functorch_wrapped_tensor(cached[0]):
+                self._bounds_cache[key] = cached
         return cached
 
     def clip_action(self, action: Tensor) -> Tensor:
@@ -385,7 +390,8 @@ class ControlSystem:
         if mask is None:
             mask = torch.zeros(self.state_dim, dtype=torch.bool, device=like.device)
             mask[list(self.angle_coordinates)] = True
-            self._bounds_cache[key] = mask
+            if not is_functorch_wrapped_tensor(mask):  # (see _bounds)
+                self._bounds_cache[key] = mask
         return mask
 
     def observe(self, state: Tensor) -> Tensor:
