@@ -9,6 +9,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from sdec_trl import make_env
+from sdec_trl.baselines import lqr_value_prior
 from sdec_trl.losses import SpectralSACLoss, centred_ridge_fit
 from sdec_trl.modules import (
     MLPCritic,
@@ -29,14 +30,20 @@ def batch(n_steps=8):
     return data
 
 
-def spectral_loss(kind="rff", normalize=False, m=32, heads=1, **kw):
+def spectral_loss(kind="rff", normalize=False, m=32, heads=1, prior=False, **kw):
     system = ENV.system
     if kind == "rff":
         feats = RandomFourierFeatures(system, m, seed=0)
     else:
         feats = NystromFeatures(system, m, num_landmarks=2 * m, seed=0)
     critic = TensorDictModule(
-        SpectralCritic(feats, normalize=normalize, scale=3.0 if normalize else 1.0, heads=heads),
+        SpectralCritic(
+            feats,
+            normalize=normalize,
+            scale=3.0 if normalize else 1.0,
+            heads=heads,
+            value_prior=lqr_value_prior(system) if prior else None,
+        ),
         in_keys=["state", "action"],
         out_keys=["state_action_value"],
     )
@@ -66,6 +73,7 @@ def mlp_loss():
         lambda: spectral_loss("rff"),
         lambda: spectral_loss("nystrom", normalize=True),
         lambda: spectral_loss("rff", num_qvalue_nets=3),
+        lambda: spectral_loss("rff", normalize=True, prior=True),
         mlp_loss,
     ],
 )
@@ -539,8 +547,9 @@ def test_value_cap_of_the_config_is_the_scaled_reward_bound_over_one_minus_gamma
         lambda: spectral_loss("rff"),
         lambda: spectral_loss("nystrom", normalize=True),
         lambda: spectral_loss("rff", normalize=True, heads=2),
+        lambda: spectral_loss("rff", normalize=True, prior=True),
     ],
-    ids=["rff", "nystrom-normalised", "independent-heads"],
+    ids=["rff", "nystrom-normalised", "independent-heads", "value-prior"],
 )
 def test_fit_critic_is_the_ridge_least_squares_fit_of_the_soft_targets(make):
     """fit_critic's heads equal an independent solve (numpy's lstsq on the design augmented by

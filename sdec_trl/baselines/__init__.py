@@ -54,6 +54,7 @@ from sdec_trl.baselines.lqr import (
     LinearQuadraticModel,
     LQRFeedback,
     linear_quadratic_model,
+    lqr_value_prior,
     make_lqr_policy,
     solve_dare,
 )
@@ -81,6 +82,7 @@ __all__ = [
     "controller_applies",
     "fit_quadratic_cost",
     "linear_quadratic_model",
+    "lqr_value_prior",
     "make_controller",
     "make_lqr_policy",
     "solve_dare",

@@ -36,6 +36,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from sdec_trl.baselines.expansion import expand_cost, linearize_dynamics
+from sdec_trl.checks import check_real
+from sdec_trl.modules.value_prior import QuadraticValuePrior
 from sdec_trl.systems import ControlSystem
 
 __all__ = [
@@ -43,6 +45,7 @@ __all__ = [
     "LinearQuadraticModel",
     "linear_quadratic_model",
     "lqr_gain",
+    "lqr_value_prior",
     "make_lqr_policy",
     "solve_dare",
 ]
@@ -311,3 +314,48 @@ def make_lqr_policy(
     policy = TensorDictModule(module, in_keys=["state"], out_keys=["action"])
     policy.model = model
     return policy
+
+
+def lqr_value_prior(
+    system: ControlSystem,
+    *,
+    gamma: float | None = None,
+    state_cost: float | Sequence[float] | None = None,
+    action_cost: float | Sequence[float] | None = None,
+):
+    """The discounted LQR cost-to-go about ``system``'s target as a critic's value prior.
+
+    Solves the DARE of the discounted problem (``A, B`` scaled by ``sqrt(gamma)``, the same
+    ``Q, R, N`` as :func:`linear_quadratic_model`), so ``V_0(e) = -e^T P_gamma e`` satisfies
+    the discounted Bellman equation of the linear-quadratic approximation exactly, and returns
+    it as a :class:`~sdec_trl.modules.value_prior.QuadraticValuePrior` (the spectral critic's
+    ``value_prior``).
+
+    Args:
+        system (ControlSystem): a system with ``target_state`` and ``target_action``.
+        gamma (float, optional): the discount; defaults to the system's.
+        state_cost, action_cost: extra diagonal weights, see :func:`linear_quadratic_model`
+            (the library's LQR controller uses its system's defaults,
+            :data:`sdec_trl.baselines.DEFAULT_OPTIONS`).
+
+    Raises:
+        ValueError: as :func:`linear_quadratic_model`, or for ``gamma`` outside ``(0, 1]``.
+
+    Examples:
+        >>> from sdec_trl import make_system
+        >>> from sdec_trl.baselines.lqr import lqr_value_prior
+        >>> prior = lqr_value_prior(make_system("pendulum"))
+        >>> prior.P.shape, bool(prior(prior.target_state.unsqueeze(0)) == 0)
+        (torch.Size([2, 2]), True)
+    """
+    gamma = system.gamma if gamma is None else gamma
+    check_real("gamma", gamma, low=0.0, high=1.0, low_open=True)
+    model = linear_quadratic_model(system, state_cost=state_cost, action_cost=action_cost)
+    root = gamma**0.5
+    try:
+        P = solve_dare(root * model.A, root * model.B, model.Q, model.R, model.N)
+    except ValueError as err:
+        raise ValueError(
+            f"the discounted LQR of system {system.name!r} (gamma={gamma}) failed: {err}"
+        ) from err
+    return QuadraticValuePrior(system, P, model.target_state)

@@ -7,7 +7,8 @@ practical SDEC of the paper's "Simulations" section parameterises
     Q(s, a) = r(s, a) + gamma * (w^T psi_bar(s, a) + b),
 
 with ``psi_bar`` the random Fourier or Nystrom features of ``obs(f(s, a))`` (optionally
-normalised as in the authors' code), ``w`` and ``b`` the trained linear head.
+normalised as in the authors' code), ``w`` and ``b`` the trained linear head. An optional
+known part of the value (:mod:`sdec_trl.modules.value_prior`) is added beside the reward.
 """
 
 from __future__ import annotations
@@ -58,6 +59,11 @@ class SpectralCritic(nn.Module):
         fuse (bool, optional): let :meth:`values` (what the SAC loss calls) evaluate
             layer-normalised random features without writing the ``[B, m]`` feature matrix
             (see :attr:`fused`). Defaults to True.
+        value_prior (nn.Module, optional): a known part ``V_0`` of the continuation value, a
+            map from next states ``f(s, a)`` ``[*B, n]`` to ``[*B]`` (e.g.
+            :func:`~sdec_trl.baselines.lqr.lqr_value_prior`, the discounted LQR cost-to-go
+            about the goal): ``Q = c r + gamma (c V_0(f(s, a)) + w^T psi_bar + b)``, so the
+            head fits the residual (:mod:`sdec_trl.modules.value_prior`). Defaults to None.
 
     Examples:
         >>> import torch
@@ -84,8 +90,15 @@ class SpectralCritic(nn.Module):
         reward_scale: float = 1.0,
         heads: int = 1,
         fuse: bool = True,
+        value_prior: nn.Module | None = None,
     ) -> None:
         super().__init__()
+        if value_prior is not None and not isinstance(value_prior, nn.Module):
+            raise ValueError(
+                f"value_prior must be an nn.Module (next state -> value), got "
+                f"{type(value_prior).__name__}."
+            )
+        self.value_prior = value_prior
         if not isinstance(features, SpectralFeatures):
             raise ValueError(
                 f"features must be a SpectralFeatures transform, got {type(features).__name__}."
@@ -134,22 +147,42 @@ class SpectralCritic(nn.Module):
     def embed(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(psi_bar / (scale g), c r)``: the features before the fixed scale and the learnable
         gain (both are applied to the head's weights, an ``m``-vector, rather than to the
-        ``[B, m]`` features), and the scaled reward.
+        ``[B, m]`` features), and the known part of ``Q``: the scaled reward, plus ``gamma c
+        V_0(f(s, a))`` with a ``value_prior``.
 
         This part has no trainable parameter; :meth:`head_values` applies the heads.
         """
-        psi, reward = self.features.embed(state, action)
+        features = self.features
+        if self.value_prior is None:
+            psi, reward = features.embed(state, action)
+        else:
+            nxt, z = self._next(state, action)
+            psi, reward = features.feature_map(z), features.system.reward(state, action)
         if self.normalize and self.heads > 1:
             blocks = psi.reshape(*psi.shape[:-1], self.heads, -1)
             psi = nn.functional.layer_norm(blocks, (blocks.shape[-1],)).reshape(psi.shape)
         elif self.normalize:
             psi = nn.functional.layer_norm(psi, (psi.shape[-1],))
-        return psi, self._scaled_reward(reward, psi.dtype)
+        known = self._scaled_reward(reward, psi.dtype)
+        if self.value_prior is not None:
+            known = known + self._prior_term(nxt, psi.dtype)
+        return psi, known
+
+    def _next(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(f(s, a), obs(f(s, a)))``, the dynamics evaluated once."""
+        features = self.features
+        features._check_inputs(state, action)
+        nxt = features.system.dynamics(state, action)
+        return nxt, features.system.observe(nxt)
 
     def _scaled_reward(self, reward: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
         """``c r(s, a)`` in ``dtype``."""
         reward = reward.to(dtype)
         return reward * self.reward_scale if self.reward_scale != 1.0 else reward
+
+    def _prior_term(self, next_state: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """``gamma c V_0(f(s, a))`` in ``dtype``."""
+        return self.value_prior(next_state).to(dtype) * (self.discount * self.reward_scale)
 
     def head_values(
         self, psi: torch.Tensor, reward: torch.Tensor, params: TensorDictBase
@@ -217,11 +250,17 @@ class SpectralCritic(nn.Module):
             psi, reward = self.embed(state, action)
             return self.head_values(psi, reward, params)
         features = self.features
-        z = features.next_point(state, action).to(features.omega.dtype)
+        if self.value_prior is None:
+            z = features.next_point(state, action)
+        else:
+            nxt, z = self._next(state, action)
+        z = z.to(features.omega.dtype)
         weight, bias = self._head_weights(params)
         u = normalized_fourier_heads(z, features.omega, features.phase, weight, bias[:, 0])
-        reward = self._scaled_reward(features.system.reward(state, action), u.dtype)
-        return (reward.unsqueeze(-1) + self.discount * u).movedim(-1, 0)
+        known = self._scaled_reward(features.system.reward(state, action), u.dtype)
+        if self.value_prior is not None:
+            known = known + self._prior_term(nxt, u.dtype)
+        return (known.unsqueeze(-1) + self.discount * u).movedim(-1, 0)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         psi, reward = self.embed(state, action)

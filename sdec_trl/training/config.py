@@ -315,6 +315,11 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             (plain ridge) or ``"heads"``, the weights the fit replaces (a proximal step;
             :func:`~sdec_trl.losses.centred_ridge_fit`): the directions the window does not
             determine keep what the critic had.
+        value_prior: add the discounted LQR cost-to-go about the system's goal, ``V_0(f(s, a))``,
+            to the spectral critic beside the reward (:func:`~sdec_trl.baselines.lqr_value_prior`
+            with the LQR controller's weights; :mod:`sdec_trl.modules.value_prior`), so the
+            features fit ``V - V_0``: the value's quadratic part near the goal is then exact
+            (benchmarks/RESULTS.md, issue 11, findings 22 and 23). Needs a target equilibrium.
         value_cap: clip the target critic's next-state value at the largest discounted return
             the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (``reward_scale *
             reward_max`` for a negative bound where episodes can end; 0 for the built-in
@@ -369,6 +374,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     critic_fit_samples: int = 8_192
     critic_fit_ridge: float = 0.003
     critic_fit_anchor: str = "zero"
+    value_prior: bool = False
     value_cap: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -398,6 +404,11 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
                 f"features of one Gram matrix are not independent, got {self.features!r}."
             )
         check_nonnegative("critic_ridge", self.critic_ridge)
+        if self.value_prior and self.features == "mlp":
+            raise ValueError(
+                "value_prior adds a known value beside the spectral critic's linear heads; the "
+                "MLP critic (features='mlp') has none: use value_prior=False."
+            )
         if self.critic_ridge and self.features == "mlp":
             raise ValueError(
                 "critic_ridge is a ridge on the spectral critic's linear heads; the MLP critic "

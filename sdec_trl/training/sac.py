@@ -20,6 +20,7 @@ from torchrl.data.postprocs import MultiStep
 from torchrl.envs import RewardScaling, TransformedEnv
 from torchrl.objectives import SoftUpdate
 
+from sdec_trl.baselines import DEFAULT_OPTIONS, lqr_value_prior
 from sdec_trl.envs import ControlEnv
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, TanhNormalPolicy, make_actor
@@ -49,12 +50,18 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
     else:
         heads = config.num_critics if config.independent_heads else 1
         features = make_features(config, system, num_features=config.num_features * heads)
+        prior = None
+        if config.value_prior:
+            lqr_weights = DEFAULT_OPTIONS.get(system.name, {}).get("lqr", {})
+            system.require_target("value_prior (the discounted LQR cost-to-go about the goal)")
+            prior = lqr_value_prior(system, **lqr_weights)
         critic = SpectralCritic(
             features,
             normalize=config.normalize,
             scale=config.feature_scale,
             reward_scale=config.reward_scale,
             heads=heads,
+            value_prior=prior,
         )
         in_keys = ["state", "action"]
     qvalue = TensorDictModule(critic, in_keys=in_keys, out_keys=["state_action_value"]).to(device)
