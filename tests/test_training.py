@@ -75,8 +75,14 @@ def _uniform_policy(system):
 
 @pytest.mark.parametrize(
     "features, options",
-    [("rff", {}), ("nystrom", {}), ("mlp", {}), ("rff", {"critic_fit": "lstsq"})],
-    ids=["rff", "nystrom", "mlp", "rff-lstsq"],
+    [
+        ("rff", {}),
+        ("nystrom", {}),
+        ("mlp", {}),
+        ("rff", {"critic_fit": "lstsq"}),
+        ("rff", {"value_prior": True}),
+    ],
+    ids=["rff", "nystrom", "mlp", "rff-lstsq", "rff-value-prior"],
 )
 def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, features, options):
     full = SACTrainer(tiny(features=features, **options), tmp_path / "full", progress=False)

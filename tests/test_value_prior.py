@@ -129,3 +129,20 @@ def test_config_and_trainer_refuse_a_prior_they_cannot_build(tmp_path):
     config = SACConfig(system="no_goal", value_prior=True, total_steps=2000, num_features=16)
     with pytest.raises(ValueError, match="value_prior"):
         SACTrainer(config, tmp_path, system=no_goal, progress=False)
+
+
+def test_a_compiled_run_with_the_prior_trains_without_graph_breaks(tmp_path):
+    """The prior's state error (its angle mask) inside the compiled update: no dynamo warning
+    (warnings are errors here), finite losses, and the prior in the checkpoint's critic."""
+    from sdec_trl.training import SACConfig, SACTrainer
+
+    config = SACConfig(
+        system="pendulum", sigma=1.0, total_steps=600, warmup_steps=200, num_envs=4,
+        steps_per_round=25, eval_every=600, eval_episodes=2, num_features=32,
+        actor_hidden=(32, 32), batch_size=32, threads=1, compile=True, value_prior=True,
+    )  # fmt: skip
+    trainer = SACTrainer(config, tmp_path / "run", progress=False)
+    summary = trainer.train()
+    assert math.isfinite(summary["final_return_mean"])
+    critic = trainer.loss.qvalue_network.module
+    torch.testing.assert_close(critic.value_prior.P, lqr_value_prior(make_system("pendulum")).P)

@@ -1,4 +1,4 @@
-"""Networks: the spectral critic, the MLP baseline critic, the SAC actor, the log-linear policy,
+"""Networks: the spectral critic (and its value prior), the MLP baseline critic, the SAC actor, the log-linear policy,
 the deep Koopman model of the DKUC baseline."""
 
 from sdec_trl.modules.actor import (
@@ -17,6 +17,7 @@ from sdec_trl.modules.loglinear import (
     make_loglinear_actor,
 )
 from sdec_trl.modules.mlp_critic import MLPCritic
+from sdec_trl.modules.value_prior import QuadraticValuePrior
 
 __all__ = [
     "BoundedLogStd",
@@ -24,6 +25,7 @@ __all__ = [
     "KoopmanModel",
     "LogLinearPolicy",
     "MLPCritic",
+    "QuadraticValuePrior",
     "SpectralCritic",
     "TanhNormalPolicy",
     "action_grid",

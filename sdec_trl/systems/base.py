@@ -47,6 +47,16 @@ def _as_vector(value, name: str, length: int, *, allow_none: bool = False) -> Te
     return vec
 
 
+def _may_cache(tensor: Tensor) -> bool:
+    """Whether a tensor made for a system's cache may be kept: not while torch.compile traces
+    (a fake tensor; the traced graph makes its own) and not under a torch.func transform (the
+    baselines' vmap of jacrev), whose wrapped tensors must not leak out of it (a later call, a
+    deepcopy of the system: "Cannot access storage of TensorWrapper")."""
+    if torch.compiler.is_compiling():
+        return False
+    return not is_functorch_wrapped_tensor(tensor)
+
+
 class ControlSystem:
     """A stochastic nonlinear control problem ``s' = f(s, a) + eps`` (paper, eq. ``nonlinear_control``).
 
@@ -338,10 +348,7 @@ class ControlSystem:
         cached = self._bounds_cache.get(key)
         if cached is None:
             cached = (self.action_low.to(like), self.action_high.to(like))
-            # not under a torch.func transform (the baselines' vmap of jacrev): tensors made
-            # there are the transform's wrappers, which must not leak out of it (a later call,
-            # a deepcopy of the system: "Cannot access storage of TensorWrapper")
-            if not is_functorch_wrapped_tensor(cached[0]):
+            if _may_cache(cached[0]):
                 self._bounds_cache[key] = cached
         return cached
 
@@ -390,7 +397,7 @@ class ControlSystem:
         if mask is None:
             mask = torch.zeros(self.state_dim, dtype=torch.bool, device=like.device)
             mask[list(self.angle_coordinates)] = True
-            if not is_functorch_wrapped_tensor(mask):  # (see _bounds)
+            if _may_cache(mask):
                 self._bounds_cache[key] = mask
         return mask
 
