@@ -100,6 +100,15 @@ def test_critic_with_a_prior_adds_gamma_c_v0_of_the_next_state(kind, normalize, 
     torch.testing.assert_close(grad_prior, grad_plain + grad_extra)
 
 
+def test_the_floor_keeps_the_quadratic_inside_its_level_set_and_is_flat_beyond():
+    system = make_system("pendulum")
+    plain, floored = lqr_value_prior(system), lqr_value_prior(system, floor=-1.0)
+    x = torch.tensor([[0.1, 0.2], [0.3, -0.5], [2.0, 0.0], [0.0, 8.0]])
+    v = plain(x)
+    assert (v[:2] > -1.0).all() and (v[2:] < -1.0).all()
+    torch.testing.assert_close(floored(x), torch.cat([v[:2], torch.full((2,), -1.0)]))
+
+
 def test_bad_priors_are_refused():
     system = make_system("pendulum")
     with pytest.raises(ValueError, match=r"P must have shape \(2, 2\)"):
@@ -114,6 +123,8 @@ def test_bad_priors_are_refused():
         SpectralCritic(RandomFourierFeatures(system, 8, seed=0), value_prior=lambda x: x)
     with pytest.raises(ValueError, match="gamma"):
         lqr_value_prior(system, gamma=1.5)
+    with pytest.raises(ValueError, match="floor must be a finite negative value"):
+        lqr_value_prior(system, floor=0.5)
 
 
 def test_config_and_trainer_refuse_a_prior_they_cannot_build(tmp_path):
@@ -121,6 +132,10 @@ def test_config_and_trainer_refuse_a_prior_they_cannot_build(tmp_path):
 
     with pytest.raises(ValueError, match="value_prior adds a known value"):
         SACConfig(features="mlp", value_prior=True)
+    with pytest.raises(ValueError, match="needs value_prior=True"):
+        SACConfig(value_prior_floor=-1.0)
+    with pytest.raises(ValueError, match="value_prior_floor"):
+        SACConfig(value_prior=True, value_prior_floor=0.0)
     no_goal = ControlSystem(
         name="no_goal", state_dim=2, action_dim=1, dynamics=_f, reward=_r,
         sample_initial_state=lambda n, g: torch.zeros(n, 2), action_low=[-1.0],

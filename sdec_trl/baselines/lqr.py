@@ -322,6 +322,7 @@ def lqr_value_prior(
     gamma: float | None = None,
     state_cost: float | Sequence[float] | None = None,
     action_cost: float | Sequence[float] | None = None,
+    floor: float | None = None,
 ):
     """The discounted LQR cost-to-go about ``system``'s target as a critic's value prior.
 
@@ -337,6 +338,8 @@ def lqr_value_prior(
         state_cost, action_cost: extra diagonal weights, see :func:`linear_quadratic_model`
             (the library's LQR controller uses its system's defaults,
             :data:`sdec_trl.baselines.DEFAULT_OPTIONS`).
+        floor (float, optional): clip ``V_0`` below at this value (see
+            :class:`~sdec_trl.modules.value_prior.QuadraticValuePrior`).
 
     Raises:
         ValueError: as :func:`linear_quadratic_model`, or for ``gamma`` outside ``(0, 1]``.
@@ -358,4 +361,4 @@ def lqr_value_prior(
         raise ValueError(
             f"the discounted LQR of system {system.name!r} (gamma={gamma}) failed: {err}"
         ) from err
-    return QuadraticValuePrior(system, P, model.target_state)
+    return QuadraticValuePrior(system, P, model.target_state, floor=floor)

@@ -15,6 +15,8 @@ directions it barely varies in, and the LQR's ``P`` is exactly that part).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
@@ -31,6 +33,10 @@ class QuadraticValuePrior(nn.Module):
         system (ControlSystem): gives the state error (angle coordinates wrapped).
         P (Tensor): ``[n, n]`` symmetric positive semi-definite cost-to-go matrix.
         target_state (Tensor): ``x*``, ``[n]``.
+        floor (float, optional): ``V_0`` is clipped below at this (negative) value: the
+            quadratic inside the level set ``e^T P e <= -floor`` where the linearisation
+            holds, flat beyond it, so states far from the goal (a fall, a swing-up) are left
+            to the features. Defaults to None (no clip).
 
     :func:`sdec_trl.baselines.lqr.lqr_value_prior` builds it from the discounted LQR of a
     system about its goal.
@@ -45,8 +51,13 @@ class QuadraticValuePrior(nn.Module):
         tensor([ 0.0000, -1.2500, -0.0000])
     """
 
-    def __init__(self, system: ControlSystem, P: Tensor, target_state: Tensor) -> None:
+    def __init__(
+        self, system: ControlSystem, P: Tensor, target_state: Tensor, floor: float | None = None
+    ) -> None:
         super().__init__()
+        if floor is not None and not (math.isfinite(floor) and floor < 0):
+            raise ValueError(f"floor must be a finite negative value (or None), got {floor!r}.")
+        self.floor = None if floor is None else float(floor)
         if not isinstance(system, ControlSystem):
             raise ValueError(f"system must be a ControlSystem, got {type(system).__name__}.")
         n = system.state_dim
@@ -66,4 +77,5 @@ class QuadraticValuePrior(nn.Module):
 
     def forward(self, state: Tensor) -> Tensor:
         error = self.system.state_error(state, self.target_state.to(state))
-        return -torch.einsum("...i,ij,...j->...", error, self.P.to(state), error)
+        value = -torch.einsum("...i,ij,...j->...", error, self.P.to(state), error)
+        return value if self.floor is None else value.clamp(min=self.floor)

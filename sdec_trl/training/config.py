@@ -320,6 +320,9 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             with the LQR controller's weights; :mod:`sdec_trl.modules.value_prior`), so the
             features fit ``V - V_0``: the value's quadratic part near the goal is then exact
             (benchmarks/RESULTS.md, issue 11, findings 22 and 23). Needs a target equilibrium.
+        value_prior_floor: with ``value_prior``, clip ``V_0`` below at this negative value (in
+            the system's reward units): the quadratic where the linearisation holds, flat
+            beyond (``None``: no clip).
         value_cap: clip the target critic's next-state value at the largest discounted return
             the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (``reward_scale *
             reward_max`` for a negative bound where episodes can end; 0 for the built-in
@@ -375,6 +378,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     critic_fit_ridge: float = 0.003
     critic_fit_anchor: str = "zero"
     value_prior: bool = False
+    value_prior_floor: float | None = None
     value_cap: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -404,6 +408,13 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
                 f"features of one Gram matrix are not independent, got {self.features!r}."
             )
         check_nonnegative("critic_ridge", self.critic_ridge)
+        if self.value_prior_floor is not None:
+            if not self.value_prior:
+                raise ValueError(
+                    f"value_prior_floor={self.value_prior_floor!r} clips the value prior: it "
+                    "needs value_prior=True."
+                )
+            check_real("value_prior_floor", self.value_prior_floor, high=0.0, high_open=True)
         if self.value_prior and self.features == "mlp":
             raise ValueError(
                 "value_prior adds a known value beside the spectral critic's linear heads; the "

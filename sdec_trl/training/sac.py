@@ -54,7 +54,7 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         if config.value_prior:
             lqr_weights = DEFAULT_OPTIONS.get(system.name, {}).get("lqr", {})
             system.require_target("value_prior (the discounted LQR cost-to-go about the goal)")
-            prior = lqr_value_prior(system, **lqr_weights)
+            prior = lqr_value_prior(system, floor=config.value_prior_floor, **lqr_weights)
         critic = SpectralCritic(
             features,
             normalize=config.normalize,
