@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.objectives import SoftUpdate
 
 from sdec_trl import ControlSystem, make_system
 from sdec_trl.baselines import lqr_value_prior
@@ -161,3 +162,22 @@ def test_a_compiled_run_with_the_prior_trains_without_graph_breaks(tmp_path):
     assert math.isfinite(summary["final_return_mean"])
     critic = trainer.loss.qvalue_network.module
     torch.testing.assert_close(critic.value_prior.P, lqr_value_prior(make_system("pendulum")).P)
+
+
+def test_with_the_prior_the_first_critic_is_the_priors_q():
+    """The residual heads start at zero (and their targets): Q = c r + gamma c V_0(f(s, a))."""
+    from sdec_trl.training import SACConfig
+    from sdec_trl.training.sac import make_sac_components
+
+    system = make_system("pendulum", sigma=1.0)
+    config = SACConfig(system="pendulum", value_prior=True, reward_scale=2.0, num_features=32)
+    loss = make_sac_components(config, system)["loss"]
+    SoftUpdate(loss, tau=0.005)  # a target updater, as in training
+    critic = loss.qvalue_network.module
+    s, a = torch.randn(6, 2), torch.rand(6, 1)
+    expected = 2.0 * system.reward(s, a) + system.gamma * 2.0 * lqr_value_prior(system)(
+        system.dynamics(s, a)
+    )
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        q = critic.values(s, a, params["module"])
+        torch.testing.assert_close(q, expected.expand_as(q))

@@ -76,6 +76,13 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         value_max=_value_max(config, system),
     )
     loss.make_value_estimator(gamma=system.gamma)
+    if config.value_prior:
+        # the heads fit the residual V - V_0: they start at zero, so the first critic is the
+        # prior's Q (a random head would add a function larger than V_0's differences)
+        # (the target's copy is made from these when first read, so it starts at zero too)
+        with torch.no_grad():
+            loss.qvalue_network_params["module", "head", "weight"].zero_()
+            loss.qvalue_network_params["module", "head", "bias"].zero_()
     scaling = None
     if config.reward_scale != 1.0:
         scaling = RewardScaling(loc=0.0, scale=config.reward_scale)
