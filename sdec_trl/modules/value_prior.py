@@ -47,8 +47,8 @@ class QuadraticValuePrior(nn.Module):
         >>> from sdec_trl.modules.value_prior import QuadraticValuePrior
         >>> system = make_system("pendulum")
         >>> prior = QuadraticValuePrior(system, torch.eye(2), system.target_state)
-        >>> prior(torch.tensor([[0.0, 0.0], [0.5, -1.0], [6.2832, 0.0]])).round(decimals=3)
-        tensor([ 0.0000, -1.2500, -0.0000])
+        >>> prior(torch.tensor([[0.0, 0.0], [0.5, -1.0], [6.2832, 0.0]])).round(decimals=3).tolist()
+        [-0.0, -1.25, -0.0]
     """
 
     def __init__(
