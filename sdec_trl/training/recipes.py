@@ -60,10 +60,15 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
                 "critic_fit": "lstsq",
                 "critic_fit_after": 20_000,
             },
+            # Nystrom: the same least-squares phase after 20k; on the protocol (3 seeds, 50k,
+            # chosen on validation starts) -8.31 / -11.7 against SGD's -10.69 / -13.28 at 30k
+            # (sigma 0 / 1; finding 24)
             "nystrom": {
                 "terminate": True,
                 "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0),
                 "value_cap": True,
+                "critic_fit": "lstsq",
+                "critic_fit_after": 20_000,
             },
         },
         # random features and Nystrom: a regularising cost in the training reward (300 times
