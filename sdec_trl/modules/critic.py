@@ -152,37 +152,31 @@ class SpectralCritic(nn.Module):
 
         This part has no trainable parameter; :meth:`head_values` applies the heads.
         """
-        features = self.features
-        if self.value_prior is None:
-            psi, reward = features.embed(state, action)
-        else:
-            nxt, z = self._next(state, action)
-            psi, reward = features.feature_map(z), features.system.reward(state, action)
+        next_state, z = self.features.next_state_and_point(state, action)
+        psi = self.features.feature_map(z)
         if self.normalize and self.heads > 1:
             blocks = psi.reshape(*psi.shape[:-1], self.heads, -1)
             psi = nn.functional.layer_norm(blocks, (blocks.shape[-1],)).reshape(psi.shape)
         elif self.normalize:
             psi = nn.functional.layer_norm(psi, (psi.shape[-1],))
-        known = self._scaled_reward(reward, psi.dtype)
+        return psi, self._known(state, action, next_state, psi.dtype)
+
+    def _known(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        next_state: torch.Tensor,
+        dtype: torch.dtype,
+    ) -> torch.Tensor:
+        """The known part of ``Q`` in ``dtype``: ``c r(s, a)``, plus ``gamma c V_0(f(s, a))``
+        with a value prior."""
+        known = self.features.system.reward(state, action).to(dtype)
+        if self.reward_scale != 1.0:
+            known = known * self.reward_scale
         if self.value_prior is not None:
-            known = known + self._prior_term(nxt, psi.dtype)
-        return psi, known
-
-    def _next(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(f(s, a), obs(f(s, a)))``, the dynamics evaluated once."""
-        features = self.features
-        features._check_inputs(state, action)
-        nxt = features.system.dynamics(state, action)
-        return nxt, features.system.observe(nxt)
-
-    def _scaled_reward(self, reward: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        """``c r(s, a)`` in ``dtype``."""
-        reward = reward.to(dtype)
-        return reward * self.reward_scale if self.reward_scale != 1.0 else reward
-
-    def _prior_term(self, next_state: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        """``gamma c V_0(f(s, a))`` in ``dtype``."""
-        return self.value_prior(next_state).to(dtype) * (self.discount * self.reward_scale)
+            prior = self.value_prior(next_state).to(dtype)
+            known = known + prior * (self.discount * self.reward_scale)
+        return known
 
     def head_values(
         self, psi: torch.Tensor, reward: torch.Tensor, params: TensorDictBase
@@ -250,16 +244,12 @@ class SpectralCritic(nn.Module):
             psi, reward = self.embed(state, action)
             return self.head_values(psi, reward, params)
         features = self.features
-        if self.value_prior is None:
-            z = features.next_point(state, action)
-        else:
-            nxt, z = self._next(state, action)
-        z = z.to(features.omega.dtype)
+        next_state, z = features.next_state_and_point(state, action)
         weight, bias = self._head_weights(params)
-        u = normalized_fourier_heads(z, features.omega, features.phase, weight, bias[:, 0])
-        known = self._scaled_reward(features.system.reward(state, action), u.dtype)
-        if self.value_prior is not None:
-            known = known + self._prior_term(nxt, u.dtype)
+        u = normalized_fourier_heads(
+            z.to(features.omega.dtype), features.omega, features.phase, weight, bias[:, 0]
+        )
+        known = self._known(state, action, next_state, u.dtype)
         return (known.unsqueeze(-1) + self.discount * u).movedim(-1, 0)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -130,8 +130,16 @@ class SpectralFeatures(Transform):
 
     def next_point(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``z = obs(f(s, a))``, the point the features see: ``[*B, obs_dim]``."""
+        return self.next_state_and_point(state, action)[1]
+
+    def next_state_and_point(
+        self, state: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(f(s, a), obs(f(s, a)))``: the noise-free next state and the point the features
+        see, the dynamics evaluated once (a critic's value prior reads the state)."""
         self._check_inputs(state, action)
-        return self.system.observe(self.system.dynamics(state, action))
+        next_state = self.system.dynamics(state, action)
+        return next_state, self.system.observe(next_state)
 
     def embed(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(psi(obs(f(s, a))), r(s, a))`` with shapes ``[*B, m]`` and ``[*B]``."""
