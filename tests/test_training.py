@@ -352,13 +352,7 @@ def test_the_cli_trains_with_the_systems_recipe_and_flags_override_it(tmp_path):
                 reason="issue 11: no cart-pole setting found that beats zero force clearly",
             ),
         ),
-        pytest.param(
-            "quadrotor2d",
-            marks=pytest.mark.xfail(
-                run=False,
-                reason="issue 11: the drone recipe (authors' settings) needs ~25 min here",
-            ),
-        ),
+        "quadrotor2d",
     ],
 )
 def test_each_recipe_beats_the_zero_action_in_a_short_run(tmp_path, system):

@@ -80,9 +80,15 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # the authors' settings (4096 features, batch 1024, reward x10), which ran at 14
         # updates/s. Nystrom with the same settings reaches -24 and -28 (its checkpoints chosen
         # on validation starts, finding 18; its last ones come apart: -90, -2485 at 20k),
-        # against -1724 / -2721 with the authors' settings at 10k (one seed, the protocol)
+        # against -1724 / -2721 with the authors' settings at 10k (one seed, the protocol).
+        # Random features also take the LQR cost-to-go of that costed problem as a known part
+        # of the value (value_prior): the critic's action ranking at the hover is then the
+        # LQR's from the first update; on the protocol (3 seeds, 40k, chosen on validation
+        # starts) -1.61 / -2.63 against -3.91 / -4.47, last checkpoints -1.99 / -3.22 against
+        # -9.86 / -9.26 (finding 25); with Nystrom features it does not help (-77 / -251 at
+        # 20k on validation starts, seeds 1, 2, sigma 0)
         "quadrotor2d": {
-            "rff": dict(_DRONE_COSTED),
+            "rff": dict(_DRONE_COSTED, value_prior=True),
             "nystrom": dict(_DRONE_COSTED),
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
