@@ -85,12 +85,13 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # of the value (value_prior): the critic's action ranking at the hover is then the
         # LQR's from the first update; on the protocol (3 seeds, 40k, chosen on validation
         # starts, before the target entropy below) -1.61 / -2.63 against -3.91 / -4.47, last
-        # checkpoints -1.99 / -3.22 against -9.86 / -9.26 (finding 25); with Nystrom features it does not help (-77 / -251 at
-        # 20k on validation starts, seeds 1, 2, sigma 0). And a lower target entropy (-6, the
-        # default -2): on validation starts (seeds 1, 2, 20k) best / last -1.09 / -1.22 and
-        # -0.75 / -1.86 against -3.28 / -4.35 and -1.26 / -2.13 at sigma 0, -6.11 / -7.13 and
-        # -2.80 / -2.80 against -5.50 / -5.50 and -2.91 / -2.91 at sigma 1; on the protocol,
-        # chosen, -1.16 / -2.80, last checkpoints -3.28 / -3.35 (finding 25)
+        # checkpoints -1.99 / -3.22 against -9.86 / -9.26 (finding 25); with Nystrom features
+        # it does not help (-77 / -251 at 20k on validation starts, seeds 1, 2, sigma 0). And
+        # a lower target entropy (-6, the default -2): on validation starts (seeds 1, 2, 20k)
+        # best / last -1.09 / -1.22 and -0.75 / -1.86 against -3.28 / -4.35 and -1.26 / -2.13
+        # at sigma 0, -6.11 / -7.13 and -2.80 / -2.80 against -5.50 / -5.50 and -2.91 / -2.91
+        # at sigma 1; on the protocol, chosen, -1.16 / -2.80, last checkpoints -3.28 / -3.35
+        # (finding 25)
         "quadrotor2d": {
             "rff": dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0),
             "nystrom": dict(_DRONE_COSTED),
