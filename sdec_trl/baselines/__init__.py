@@ -38,6 +38,7 @@ from sdec_trl.baselines.controllers import (
     CONTROLLERS,
     DEFAULT_OPTIONS,
     controller_applies,
+    lqr_weights,
     make_controller,
 )
 from sdec_trl.baselines.dp import GridDynamicProgramming
@@ -83,6 +84,7 @@ __all__ = [
     "fit_quadratic_cost",
     "linear_quadratic_model",
     "lqr_value_prior",
+    "lqr_weights",
     "make_controller",
     "make_lqr_policy",
     "solve_dare",

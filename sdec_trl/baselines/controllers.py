@@ -28,7 +28,13 @@ from sdec_trl.baselines.sampling_mpc import CrossEntropyMPC
 from sdec_trl.checks import check_int
 from sdec_trl.systems import ControlSystem, quadrotor2d
 
-__all__ = ["CONTROLLERS", "DEFAULT_OPTIONS", "controller_applies", "make_controller"]
+__all__ = [
+    "CONTROLLERS",
+    "DEFAULT_OPTIONS",
+    "controller_applies",
+    "lqr_weights",
+    "make_controller",
+]
 
 _UNSET = object()
 
@@ -99,8 +105,19 @@ def _defaults(system: ControlSystem, controller: str) -> dict:
     return dict(DEFAULT_OPTIONS.get(system.name, {}).get(controller, {}))
 
 
-def _lqr_weights(system: ControlSystem, state_cost, action_cost) -> dict:
-    """The LQR weights: the caller's, else the system's LQR defaults."""
+def lqr_weights(system: ControlSystem, state_cost=_UNSET, action_cost=_UNSET) -> dict:
+    """The LQR weights ``{"state_cost", "action_cost"}``: the caller's, else the system's.
+
+    The system's are its ``"lqr"`` entry of :data:`DEFAULT_OPTIONS` (``None``: the weights of
+    :func:`~sdec_trl.baselines.lqr.linear_quadratic_model` alone); the LQR controller, the
+    iLQR-MPC terminal cost and the spectral critic's value prior all take them from here.
+
+    Examples:
+        >>> from sdec_trl import make_system
+        >>> from sdec_trl.baselines.controllers import lqr_weights
+        >>> sorted(lqr_weights(make_system("pendulum"), action_cost=0.5).items())[0]
+        ('action_cost', 0.5)
+    """
     base = _defaults(system, "lqr")
     out = {}
     for key, value in (("state_cost", state_cost), ("action_cost", action_cost)):
@@ -115,7 +132,7 @@ def _make_lqr(
     action_cost: float | Sequence[float] | None = _UNSET,
 ) -> TensorDictModule:
     system.require_target("controller 'lqr'")
-    return make_lqr_policy(system, **_lqr_weights(system, state_cost, action_cost))
+    return make_lqr_policy(system, **lqr_weights(system, state_cost, action_cost))
 
 
 _GUESSES = ("target", "lqr", "mpc")
@@ -161,7 +178,7 @@ def _make_ilqr(
     action_cost: float | Sequence[float] | None = _UNSET,
 ) -> TensorDictModule:
     horizon = system.horizon if horizon is None else check_int("horizon", horizon)
-    weights = _lqr_weights(system, state_cost, action_cost)
+    weights = lqr_weights(system, state_cost, action_cost)
     planner = ILQR(
         system,
         horizon,
@@ -194,7 +211,7 @@ def _make_ilqr_mpc(
     action_cost: float | Sequence[float] | None = _UNSET,
 ) -> TensorDictModule:
     horizon = check_int("horizon", horizon)
-    weights = _lqr_weights(system, state_cost, action_cost)
+    weights = lqr_weights(system, state_cost, action_cost)
     initial_policy = _initial_policy(system, initial_guess, weights)
     terminal_weight = gain = restart = None
     if terminal_cost or replan_with_lqr:
@@ -258,7 +275,7 @@ def _make_energy(
     law = law_cls(**gains)
     if system.name == "quadrotor2d":
         return TensorDictModule(law, in_keys=["state"], out_keys=["action"])
-    model = linear_quadratic_model(system, **_lqr_weights(system, state_cost, action_cost))
+    model = linear_quadratic_model(system, **lqr_weights(system, state_cost, action_cost))
     lqr = LQRFeedback(system, model.K, model.target_state, model.target_action)
     switch = CatchSwitch(system, law, lqr, model.P, catch_level)
     return TensorDictModule(switch, in_keys=["state"], out_keys=["action"])

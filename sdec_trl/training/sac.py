@@ -20,7 +20,7 @@ from torchrl.data.postprocs import MultiStep
 from torchrl.envs import RewardScaling, TransformedEnv
 from torchrl.objectives import SoftUpdate
 
-from sdec_trl.baselines import DEFAULT_OPTIONS, lqr_value_prior
+from sdec_trl.baselines import lqr_value_prior, lqr_weights
 from sdec_trl.envs import ControlEnv
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, TanhNormalPolicy, make_actor
@@ -52,9 +52,8 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         features = make_features(config, system, num_features=config.num_features * heads)
         prior = None
         if config.value_prior:
-            lqr_weights = DEFAULT_OPTIONS.get(system.name, {}).get("lqr", {})
             system.require_target("value_prior (the discounted LQR cost-to-go about the goal)")
-            prior = lqr_value_prior(system, floor=config.value_prior_floor, **lqr_weights)
+            prior = lqr_value_prior(system, floor=config.value_prior_floor, **lqr_weights(system))
         critic = SpectralCritic(
             features,
             normalize=config.normalize,
