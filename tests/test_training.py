@@ -109,6 +109,47 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, features, 
     )
 
 
+def test_the_learning_rates_decay_to_lr_decay_and_an_interrupted_run_resumes_exactly(tmp_path):
+    """lr_decay: the three learning rates follow the half cosine from 1 to lr_decay over
+    total_steps, and a run interrupted half-way resumes on the same schedule, bit for bit."""
+    config = tiny(lr_decay=0.2)
+    full = SACTrainer(config, tmp_path / "full", progress=False)
+    full.train()
+    rows = read_scalar(tmp_path / "full", "train/lr_factor")
+    frames, factors = [r[0] for r in rows], [r[1] for r in rows]
+    expected = [0.2 + 0.8 * 0.5 * (1 + math.cos(math.pi * f / 800)) for f in frames]
+    assert factors == pytest.approx(expected, abs=1e-12)
+    assert frames[-1] == 800 and factors[-1] == pytest.approx(0.2)
+    lrs = [g["lr"] for g in full.optimizer.param_groups]
+    base = [config.actor_lr, config.critic_lr, config.alpha_lr]
+    assert lrs == pytest.approx([0.2 * lr for lr in base])
+
+    half = SACTrainer(config, tmp_path / "half", progress=False)
+    train_round = half.train_round
+
+    def interrupted():
+        if half.frames >= 400:  # after the checkpoint of the evaluation at 400 frames
+            raise KeyboardInterrupt
+        return train_round()
+
+    half.train_round = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        half.train()
+    resumed = SACTrainer(config, tmp_path / "half", resume=True, progress=False)
+    assert resumed.frames == 400
+    resumed.train()
+    a, b = full.loss.state_dict(), resumed.loss.state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert read_scalar(tmp_path / "full", "train/lr_factor") == read_scalar(
+        tmp_path / "half", "train/lr_factor"
+    )
+    with pytest.raises(ValueError, match=r"lr_decay"):
+        tiny(lr_decay=0.0)
+    with pytest.raises(ValueError, match=r"lr_decay"):
+        tiny(lr_decay=1.5)
+
+
 def test_run_folder_is_protected(tmp_path):
     SACTrainer(tiny(total_steps=400), tmp_path / "run", progress=False).train()
     with pytest.raises(

@@ -331,6 +331,12 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         critic_hidden: hidden widths of the MLP critic (``features = "mlp"``).
         actor_hidden, actor_activation: the actor MLP.
         actor_lr, critic_lr, alpha_lr: Adam learning rates.
+        lr_decay: the learning rates' factor at the end of training: each of ``actor_lr``,
+            ``critic_lr`` and ``alpha_lr`` falls from its value to ``lr_decay`` times it along
+            a half cosine over the run's ``total_steps`` frames,
+            ``lr_t = lr (d + (1 - d) (1 + cos(pi t / T)) / 2)``; 1 keeps them constant (SAC's).
+            Late in a run the policy otherwise keeps moving at full step size and a good
+            policy can wander off (benchmarks/RESULTS.md, finding 26).
         alpha_init: initial temperature.
         target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
             ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic
@@ -386,6 +392,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     actor_lr: float = 1e-4
     critic_lr: float = 3e-4
     alpha_lr: float = 3e-4
+    lr_decay: float = 1.0
     alpha_init: float = 0.1
     target_entropy: float | None = None
     tau: float = 0.005
@@ -460,6 +467,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         ):
             check_positive(name, getattr(self, name))
         check_real("tau", self.tau, low=0.0, high=1.0, low_open=True)
+        check_real("lr_decay", self.lr_decay, low=0.0, high=1.0, low_open=True)
         if self.target_entropy is not None:
             check_real("target_entropy", self.target_entropy)
         check_int("warmup_steps", self.warmup_steps, 0)

@@ -11,6 +11,7 @@ checkpoints and the progress bar.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -195,7 +196,11 @@ class SACTrainer(RoundsTrainer):
         # critic_fit="lstsq": from critic_fit_after frames on, the heads are solved after each
         # round (fit_critic) and take no gradient step (Adam with learning rate 0 leaves them)
         fitting = cfg.critic_fit == "lstsq" and self.frames > cfg.critic_fit_after
-        self.optimizer.param_groups[1]["lr"] = 0.0 if fitting else cfg.critic_lr
+        factor = lr_factor(self.frames, cfg.total_steps, cfg.lr_decay)
+        groups = self.optimizer.param_groups
+        groups[0]["lr"] = factor * cfg.actor_lr
+        groups[1]["lr"] = 0.0 if fitting else factor * cfg.critic_lr
+        groups[2]["lr"] = factor * cfg.alpha_lr
         self.replay_buffer.extend(batch.reshape(-1))
         if self.frames <= self.warmup_frames or len(self.replay_buffer) < cfg.batch_size:
             return {}
@@ -226,6 +231,7 @@ class SACTrainer(RoundsTrainer):
             )
             metrics.update({f"train/{k}": v for k, v in fit.items()})
         metrics["train/updates"] = float(self.num_updates)
+        metrics["train/lr_factor"] = factor
         reward_key = ("next", "original_reward" if cfg.n_steps > 1 else "reward")
         metrics["train/reward_mean"] = float(samples[-1].get(reward_key).mean())
         if self.config.features != "mlp":
@@ -271,6 +277,21 @@ _TERMS = (
     "target_mean",
     "td_error_rms",
 )
+
+
+def lr_factor(frames: int, total: int, final: float) -> float:
+    """The learning rates' factor after ``frames`` of ``total``: ``1`` at the start, ``final``
+    at the end, along a half cosine (``SACConfig.lr_decay``); constant 1 for ``final = 1``.
+
+    Examples:
+        >>> from sdec_trl.training.sac import lr_factor
+        >>> [round(lr_factor(t, 100, 0.1), 3) for t in (0, 50, 100, 150)]
+        [1.0, 0.55, 0.1, 0.1]
+    """
+    if final == 1.0:
+        return 1.0
+    progress = min(max(frames / total, 0.0), 1.0)
+    return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def _trainable(params) -> list[torch.nn.Parameter]:
