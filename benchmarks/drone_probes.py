@@ -5,11 +5,8 @@ Each probe trains the drone's SDEC-SAC recipe (``sdec-trl train --system quadrot
 -300, training cost 300) with one change, on seeds of our own, evaluating every 2,500 steps on
 the starts of ``--eval-seed`` (7) and choosing on those of ``--validation-seed`` (8), as the
 screening runs of finding 18 did, so the rows compare with them to the digit where the change
-has not acted yet:
+has not acted yet (finding 19's learning-rate probe is the library's ``--lr-decay`` now):
 
-- ``--lr-floor F``: the actor's and the critic's learning rates decay linearly from the recipe's
-  to ``F`` times it over the budget (the optimizer's groups set before each round; the fused
-  step reads them as inputs);
 - ``--anneal-to C``: the training cost ``c`` falls geometrically from 300 to ``C`` over the
   second half of the budget (``--anneal-start``), with every replay sample's reward recomputed
   from its ``(state, action)`` at the current ``c`` (failed steps keep the failure reward), so
@@ -17,7 +14,6 @@ has not acted yet:
 - ``--action-only W``: the training cost's action part ``W |a - a*|^2`` (the recipe's is 0.3),
   its state part at the library LQR's own weights (``c = 1``) instead of 300 times them.
 
-    python benchmarks/drone_probes.py --lr-floor 0.1 --seeds 1 2
     python benchmarks/drone_probes.py --anneal-to 30 --seeds 1 2
     python benchmarks/drone_probes.py --action-only 0.3 --seeds 1 2
 
@@ -56,9 +52,8 @@ def _reward(state, action, state_c: float, action_w: float):
 
 
 class ProbeTrainer(SACTrainer):
-    """The SAC trainer with the probe's change (learning-rate floor, cost annealing, cost split)."""
+    """The SAC trainer with the probe's change (cost annealing, cost split)."""
 
-    lr_floor: float | None = None
     anneal_to: float | None = None
     anneal_start: float = 0.5
     action_only: float | None = None
@@ -89,19 +84,10 @@ class ProbeTrainer(SACTrainer):
         frac = (self.frames / self.config.total_steps - self.anneal_start) / (1 - self.anneal_start)
         return RECIPE_COST * (self.anneal_to / RECIPE_COST) ** min(1.0, max(0.0, frac))
 
-    def train_round(self):
-        if self.lr_floor is not None:
-            scale = 1.0 - (1.0 - self.lr_floor) * min(1.0, self.frames / self.config.total_steps)
-            groups = self.optimizer.param_groups  # actor, critic, temperature (sac.py)
-            groups[0]["lr"] = self.config.actor_lr * scale
-            groups[1]["lr"] = self.config.critic_lr * scale
-        return super().train_round()
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     change = parser.add_mutually_exclusive_group(required=True)
-    change.add_argument("--lr-floor", type=float)
     change.add_argument("--anneal-to", type=float)
     change.add_argument("--action-only", type=float)
     parser.add_argument("--anneal-start", type=float, default=0.5)
@@ -118,7 +104,6 @@ def main() -> None:
         "Probe",
         (ProbeTrainer,),
         {
-            "lr_floor": args.lr_floor,
             "anneal_to": args.anneal_to,
             "anneal_start": args.anneal_start,
             "action_only": args.action_only,
