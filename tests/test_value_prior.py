@@ -1,5 +1,6 @@
 """The critic's value prior: the discounted LQR cost-to-go about the goal (modules/value_prior)."""
 
+import functools
 import math
 
 import pytest
@@ -181,3 +182,128 @@ def test_with_the_prior_the_first_critic_is_the_priors_q():
     for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
         q = critic.values(s, a, params["module"])
         torch.testing.assert_close(q, expected.expand_as(q))
+
+
+def _hessian(fn):
+    """Reverse over reverse (``torch.func.hessian``'s forward mode warns on this torch)."""
+    return torch.func.jacrev(torch.func.jacrev(fn))
+
+
+def _fitted_part(critic, next_state):
+    """``w^T psi_bar`` of ``critic``'s head (no bias) as a function of the next state ``[n]``."""
+    z = critic.features.system.observe(next_state.unsqueeze(0))
+    psi = critic._normalized(critic.features.feature_map(z))
+    if critic.goal_anchor:
+        psi = psi - critic._anchor_terms(critic.goal_chart(next_state.unsqueeze(0)))
+    if critic.normalize:
+        psi = psi * critic.gain
+    return (psi[..., : critic.head.in_features] * critic.scale) @ critic.head.weight[0]
+
+
+@pytest.mark.parametrize(
+    "system_name, kind, order",
+    [
+        ("pendulum", "rff", 1),
+        ("pendulum", "rff", 2),
+        ("pendubot", "nystrom", 2),
+        ("cartpole", "rff", 1),
+        ("quadrotor2d", "nystrom", 1),
+    ],
+)
+def test_goal_anchor_makes_the_fitted_value_flat_at_the_goal(system_name, kind, order):
+    """goal_anchor=k: the fitted part of the value (random heads) and its first k derivatives
+    vanish at the goal (angles through their periodic chart), where the plain features' do
+    not; away from the goal the anchored features still vary."""
+    from sdec_trl.baselines import lqr_weights
+
+    system = make_system(system_name)
+    if kind == "rff":
+        features = RandomFourierFeatures(system, 64, seed=0)
+    else:
+        features = NystromFeatures(system, 48, num_landmarks=96, seed=0)
+    prior = lqr_value_prior(system, **lqr_weights(system)) if order == 2 else None
+    kwargs = {"normalize": True, "scale": 10.0, "value_prior": prior}
+    anchored = SpectralCritic(features, goal_anchor=order, **kwargs)
+    plain = SpectralCritic(features, **kwargs)
+    torch.nn.init.normal_(anchored.head.weight, generator=torch.Generator().manual_seed(3))
+    plain.load_state_dict(anchored.state_dict())
+    x_star = system.target_state.clone()
+    for critic, flat in ((anchored, True), (plain, False)):
+        part = functools.partial(_fitted_part, critic)
+        value = part(x_star)
+        grad = torch.func.jacrev(part)(x_star)
+        hess = _hessian(part)(x_star)
+        sizes = [float(t.detach().abs().max()) for t in (value, grad, hess)]
+        if flat:
+            assert max(sizes[: order + 1]) < 1e-3, sizes
+            if order == 1:
+                assert sizes[2] > 1.0  # the curvature is left to the fit
+        else:
+            assert min(sizes[1:]) > 1e-2, sizes
+    away = x_star + torch.randn(16, x_star.shape[0], generator=torch.Generator().manual_seed(5))
+    assert float(_fitted_part(anchored, away.to(x_star)).detach().abs().max()) > 0.1
+
+
+@pytest.mark.parametrize("normalize, heads", [(True, 1), (False, 1), (True, 2)])
+def test_goal_anchor_agrees_across_the_critics_paths(normalize, heads):
+    """forward, the stacked heads (fused or not) and embed + head_values give the same Q with
+    the anchor, and the least-squares fit's features (embed) are the anchored ones."""
+    system = make_system("pendulum", sigma=1.0)
+    features = RandomFourierFeatures(system, 64, seed=0)
+    kwargs = {"normalize": normalize, "scale": 3.0, "heads": heads, "goal_anchor": 1}
+    critic = SpectralCritic(features, **kwargs)
+    torch.nn.init.normal_(critic.head.weight, generator=torch.Generator().manual_seed(2))
+    g = torch.Generator().manual_seed(1)
+    s, a = torch.randn(7, 2, generator=g), torch.rand(7, 1, generator=g)
+    n = heads if heads > 1 else 3
+    stacked = TensorDict.from_module(critic).expand(n).clone()
+    if heads > 1:  # head j reads block j: give every head block 0's weights on its own block
+        stacked["head", "weight"] = critic.head.weight.expand(n, 1, -1).clone()
+    values = critic.values(s, a, stacked)
+    assert critic.fused == (normalize and heads == 1)
+    psi, known = critic.embed(s, a)
+    torch.testing.assert_close(
+        values, critic.head_values(psi, known, stacked), rtol=1e-4, atol=1e-4
+    )
+    torch.testing.assert_close(values[0], critic(s, a)[:, 0], rtol=1e-4, atol=1e-4)
+
+
+def test_with_the_prior_and_goal_anchor_2_the_greedy_action_at_the_goal_is_the_lqrs():
+    """Prior + goal_anchor=2 on the pendulum: whatever the heads, the critic's action gradient at
+    (x*, a*) is zero and its action curvature there is the prior's Q's (the LQR's)."""
+    system = make_system("pendulum", sigma=1.0)
+    prior = lqr_value_prior(system)
+    features = RandomFourierFeatures(system, 64, seed=0)
+    critic = SpectralCritic(features, normalize=True, scale=10.0, value_prior=prior, goal_anchor=2)
+    torch.nn.init.normal_(critic.head.weight, generator=torch.Generator().manual_seed(4))
+    s = system.target_state.unsqueeze(0)
+
+    def q(a, c=critic):
+        return c(s, a.reshape(1, 1))[0, 0]
+
+    a_star = system.target_action.clone()
+    grad = torch.func.grad(q)(a_star)
+    assert float(grad.detach().abs()) < 1e-3
+    known = SpectralCritic(features, normalize=True, scale=10.0, value_prior=prior)
+    torch.nn.init.zeros_(known.head.weight)
+    curvature = _hessian(q)(a_star)
+    expected = _hessian(functools.partial(q, c=known))(a_star)
+    torch.testing.assert_close(curvature, expected, rtol=1e-3, atol=1e-3)
+    plain = SpectralCritic(features, normalize=True, scale=10.0, value_prior=prior)
+    plain.load_state_dict(critic.state_dict())
+    assert float(torch.func.grad(functools.partial(q, c=plain))(a_star).detach().abs()) > 1e-2
+
+
+def test_goal_anchor_is_checked():
+    system = make_system("pendulum")
+    features = RandomFourierFeatures(system, 16, seed=0)
+    with pytest.raises(ValueError, match="goal_anchor must be 0, 1 or 2, got 3"):
+        SpectralCritic(features, goal_anchor=3)
+    with pytest.raises(ValueError, match=r"goal_anchor=2 .* value_prior"):
+        SpectralCritic(features, goal_anchor=2)
+    from sdec_trl.training import SACConfig
+
+    with pytest.raises(ValueError, match=r"goal_anchor=2 .* value_prior=True"):
+        SACConfig(goal_anchor=2)
+    with pytest.raises(ValueError, match="MLP critic"):
+        SACConfig(features="mlp", goal_anchor=1)
