@@ -13,8 +13,6 @@ known part of the value (:mod:`sdec_trl.modules.value_prior`) is added beside th
 
 from __future__ import annotations
 
-import warnings
-
 import torch
 from tensordict import TensorDictBase
 from torch import nn
@@ -189,22 +187,13 @@ class SpectralCritic(nn.Module):
             z = features.system.observe(x.to(dtype)).to(dtype)
             return self._normalized(features.feature_map(z.unsqueeze(0))[0])
 
-        # one vector-Jacobian product per feature, in chunks (a LayerNorm's is [m] each)
-        jacobian = torch.func.jacrev(psi_of, chunk_size=256)
         with torch.enable_grad():
             self.register_buffer("anchor_value", psi_of(x_star).detach(), persistent=False)
-            jac = jacobian(x_star.to(dtype))
+            jac = torch.func.jacrev(psi_of)(x_star.to(dtype))
             self.register_buffer("anchor_jacobian", jac.detach(), persistent=False)
             hess = None
-            if self.goal_anchor == 2:
-                # forward over reverse: n tangents of the Jacobian (reverse over reverse would
-                # take m n products of m); torch warns once that its forward-mode
-                # decompositions use torch.jit.script
-                with warnings.catch_warnings():
-                    warnings.filterwarnings(
-                        "ignore", message=".*torch.jit.script.*", category=DeprecationWarning
-                    )
-                    hess = torch.func.jacfwd(jacobian)(x_star.to(dtype))
+            if self.goal_anchor == 2:  # reverse over reverse: forward mode is not needed
+                hess = torch.func.jacrev(torch.func.jacrev(psi_of))(x_star.to(dtype))
                 # + psi(x*) I / l^2: cancels the window's curvature -psi(x*) I / l^2 at x*
                 eye = torch.eye(hess.shape[-1], dtype=hess.dtype)
                 value = self.anchor_value.to(hess.dtype)
