@@ -66,20 +66,15 @@ class SpectralCritic(nn.Module):
             head fits the residual (:mod:`sdec_trl.modules.value_prior`). Defaults to None.
         goal_anchor (int, optional): the order to which the fitted part ``w^T psi_bar`` of the
             value is flat at the system's goal ``x*``: each feature is replaced by its remainder
-            after its Taylor polynomial of that order at ``x*``, windowed so that it stays
-            bounded: ``psi~(x) = psi(x) - k(e) T(e)`` with ``k(e) = exp(-|e|^2 / (2 l^2))``
-            (``l`` = ``goal_anchor_width``) and ``T(e) = psi(x*) + J e + (1/2) e^T (H +
-            psi(x*) I / l^2) e`` (``J``, ``H`` the features' derivatives at ``x*``, the last
-            term absent at order 1; the ``I / l^2`` term cancels the window's own curvature);
-            ``e`` is the goal's chart, ``x - x*`` with ``sin(x - x*)`` for angles.
+            after the Taylor polynomial of that order at ``x*``, ``psi~(x) = psi(x) - psi(x*) -
+            J e - (1/2) e^T H e`` (``J``, ``H`` the features' derivatives at ``x*``; ``e`` the
+            goal's chart: ``x - x*``, with ``sin(x - x*)`` for angles, smooth and periodic).
             ``1``: the fitted part has zero value and gradient at ``x*``, where the optimal
             value is maximal, so at the goal the critic's action gradient is the known part's
             (zero at the goal's action for the built-in rewards): no steady-state offset can
             come from the fit. ``2`` (needs ``value_prior``): also zero curvature, so near
             ``x*`` the critic is the prior's, the LQR's ``Q``, to second order. ``0`` (the
             default): the features as they are. Needs the system's ``target_state``.
-        goal_anchor_width (float, optional): the window's width ``l`` in the chart's units.
-            Defaults to 1.0.
 
     Examples:
         >>> import torch
@@ -108,7 +103,6 @@ class SpectralCritic(nn.Module):
         fuse: bool = True,
         value_prior: nn.Module | None = None,
         goal_anchor: int = 0,
-        goal_anchor_width: float = 1.0,
     ) -> None:
         super().__init__()
         if value_prior is not None and not isinstance(value_prior, nn.Module):
@@ -153,7 +147,6 @@ class SpectralCritic(nn.Module):
                 "goal_anchor=1."
             )
         self.goal_anchor = goal_anchor
-        self.goal_anchor_width = check_positive("goal_anchor_width", goal_anchor_width)
         if goal_anchor:
             features.system.require_target("goal_anchor (the features' Taylor terms at the goal)")
             self._register_anchor(dtype)
@@ -194,10 +187,6 @@ class SpectralCritic(nn.Module):
             hess = None
             if self.goal_anchor == 2:  # reverse over reverse: forward mode is not needed
                 hess = torch.func.jacrev(torch.func.jacrev(psi_of))(x_star.to(dtype))
-                # + psi(x*) I / l^2: cancels the window's curvature -psi(x*) I / l^2 at x*
-                eye = torch.eye(hess.shape[-1], dtype=hess.dtype)
-                value = self.anchor_value.to(hess.dtype)
-                hess = hess + value[:, None, None] * eye / self.goal_anchor_width**2
         self.register_buffer(
             "anchor_hessian", None if hess is None else hess.detach(), persistent=False
         )
@@ -205,8 +194,8 @@ class SpectralCritic(nn.Module):
     def _anchor_terms(
         self, chart: torch.Tensor, weight: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """The windowed Taylor polynomial of the features at the goal, ``k(e) T(e)``
-        ``[*B, m]``, or its product with heads ``weight`` ``[N, m]``: ``[*B, N]``."""
+        """The Taylor polynomial of the features at the goal, ``psi(x*) + J e + (1/2) e^T H
+        e`` ``[*B, m]``, or its product with heads ``weight`` ``[N, m]``: ``[*B, N]``."""
         value, jac, hess = self.anchor_value, self.anchor_jacobian, self.anchor_hessian
         if weight is not None:  # contract the heads first: n and n^2 numbers per head
             value, jac = weight @ value, weight @ jac
@@ -215,8 +204,7 @@ class SpectralCritic(nn.Module):
         out = value + chart @ jac.transpose(0, 1)
         if hess is not None:
             out = out + 0.5 * torch.einsum("...i,kij,...j->...k", chart, hess, chart)
-        window = torch.exp(-0.5 * chart.pow(2).sum(-1, keepdim=True) / self.goal_anchor_width**2)
-        return window * out
+        return out
 
     @property
     def fused(self) -> bool:

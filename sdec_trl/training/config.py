@@ -328,8 +328,6 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             ``goal_anchor``): 1, zero value and gradient there, so no steady-state offset of the
             greedy action at the goal comes from the fit; 2 (with ``value_prior``), also zero
             curvature, the critic the prior's (the LQR's) to second order at the goal; 0 off.
-        goal_anchor_width: the width of the anchor's window about the goal (the Taylor terms
-            fade as ``exp(-|e|^2 / (2 l^2))``, so the features stay bounded).
         value_cap: clip the target critic's next-state value at the largest discounted return
             the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (``reward_scale *
             reward_max`` for a negative bound where episodes can end; 0 for the built-in
@@ -393,7 +391,6 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     value_prior: bool = False
     value_prior_floor: float | None = None
     goal_anchor: int = 0
-    goal_anchor_width: float = 1.0
     value_cap: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -484,7 +481,6 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             "critic_lr",
             "alpha_lr",
             "alpha_init",
-            "goal_anchor_width",
             "updates_per_step",
         ):
             check_positive(name, getattr(self, name))

@@ -63,7 +63,6 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
             heads=heads,
             value_prior=prior,
             goal_anchor=config.goal_anchor,
-            goal_anchor_width=config.goal_anchor_width,
         )
         in_keys = ["state", "action"]
     qvalue = TensorDictModule(critic, in_keys=in_keys, out_keys=["state_action_value"]).to(device)
