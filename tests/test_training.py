@@ -81,9 +81,8 @@ def _uniform_policy(system):
         ("mlp", {}),
         ("rff", {"critic_fit": "lstsq"}),
         ("rff", {"value_prior": True}),
-        ("rff", {"value_prior": True, "goal_anchor": 2}),
     ],
-    ids=["rff", "nystrom", "mlp", "rff-lstsq", "rff-value-prior", "rff-goal-anchor"],
+    ids=["rff", "nystrom", "mlp", "rff-lstsq", "rff-value-prior"],
 )
 def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, features, options):
     full = SACTrainer(tiny(features=features, **options), tmp_path / "full", progress=False)

@@ -64,17 +64,6 @@ class SpectralCritic(nn.Module):
             :func:`~sdec_trl.baselines.lqr.lqr_value_prior`, the discounted LQR cost-to-go
             about the goal): ``Q = c r + gamma (c V_0(f(s, a)) + w^T psi_bar + b)``, so the
             head fits the residual (:mod:`sdec_trl.modules.value_prior`). Defaults to None.
-        goal_anchor (int, optional): the order to which the fitted part ``w^T psi_bar`` of the
-            value is flat at the system's goal ``x*``: each feature is replaced by its remainder
-            after the Taylor polynomial of that order at ``x*``, ``psi~(x) = psi(x) - psi(x*) -
-            J e - (1/2) e^T H e`` (``J``, ``H`` the features' derivatives at ``x*``; ``e`` the
-            goal's chart: ``x - x*``, with ``sin(x - x*)`` for angles, smooth and periodic).
-            ``1``: the fitted part has zero value and gradient at ``x*``, where the optimal
-            value is maximal, so at the goal the critic's action gradient is the known part's
-            (zero at the goal's action for the built-in rewards): no steady-state offset can
-            come from the fit. ``2`` (needs ``value_prior``): also zero curvature, so near
-            ``x*`` the critic is the prior's, the LQR's ``Q``, to second order. ``0`` (the
-            default): the features as they are. Needs the system's ``target_state``.
 
     Examples:
         >>> import torch
@@ -102,7 +91,6 @@ class SpectralCritic(nn.Module):
         heads: int = 1,
         fuse: bool = True,
         value_prior: nn.Module | None = None,
-        goal_anchor: int = 0,
     ) -> None:
         super().__init__()
         if value_prior is not None and not isinstance(value_prior, nn.Module):
@@ -138,73 +126,6 @@ class SpectralCritic(nn.Module):
         if self.normalize:
             self.gain = nn.Parameter(torch.ones(m, dtype=dtype))
         self.fuse = bool(fuse)
-        if goal_anchor not in (0, 1, 2):
-            raise ValueError(f"goal_anchor must be 0, 1 or 2, got {goal_anchor!r}.")
-        if goal_anchor == 2 and value_prior is None:
-            raise ValueError(
-                "goal_anchor=2 makes the fitted value flat to second order at the goal, so the "
-                "curvature there must come from a value_prior (the LQR's); pass one or use "
-                "goal_anchor=1."
-            )
-        self.goal_anchor = goal_anchor
-        if goal_anchor:
-            features.system.require_target("goal_anchor (the features' Taylor terms at the goal)")
-            self._register_anchor(dtype)
-
-    def _normalized(self, psi: torch.Tensor) -> torch.Tensor:
-        """The LayerNorm of ``normalize`` (per block with several heads); ``psi`` otherwise."""
-        if self.normalize and self.heads > 1:
-            blocks = psi.reshape(*psi.shape[:-1], self.heads, -1)
-            return nn.functional.layer_norm(blocks, (blocks.shape[-1],)).reshape(psi.shape)
-        if self.normalize:
-            return nn.functional.layer_norm(psi, (psi.shape[-1],))
-        return psi
-
-    def goal_chart(self, state: torch.Tensor) -> torch.Tensor:
-        """``e(x)``: ``x - x*`` with ``sin(x - x*)`` on the angle coordinates, ``[*B, n]``
-        (first and second derivatives at ``x*`` those of ``x - x*``)."""
-        system = self.features.system
-        error = system.state_error(state, system.target_state.to(state))
-        if not system.angle_coordinates:
-            return error
-        return torch.where(system._angle_mask(error), torch.sin(error), error)
-
-    def _register_anchor(self, dtype: torch.dtype) -> None:
-        """``psi(x*)`` ``[m]``, ``J`` ``[m, n]`` and (order 2) ``H`` ``[m, n, n]`` of the
-        normalised features at the goal, as non-persistent buffers (recomputed from the fixed
-        features, so checkpoints do not carry them)."""
-        features = self.features
-        x_star = features.system.target_state.to(torch.float64)
-
-        def psi_of(x):
-            z = features.system.observe(x.to(dtype)).to(dtype)
-            return self._normalized(features.feature_map(z.unsqueeze(0))[0])
-
-        with torch.enable_grad():
-            self.register_buffer("anchor_value", psi_of(x_star).detach(), persistent=False)
-            jac = torch.func.jacrev(psi_of)(x_star.to(dtype))
-            self.register_buffer("anchor_jacobian", jac.detach(), persistent=False)
-            hess = None
-            if self.goal_anchor == 2:  # reverse over reverse: forward mode is not needed
-                hess = torch.func.jacrev(torch.func.jacrev(psi_of))(x_star.to(dtype))
-        self.register_buffer(
-            "anchor_hessian", None if hess is None else hess.detach(), persistent=False
-        )
-
-    def _anchor_terms(
-        self, chart: torch.Tensor, weight: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """The Taylor polynomial of the features at the goal, ``psi(x*) + J e + (1/2) e^T H
-        e`` ``[*B, m]``, or its product with heads ``weight`` ``[N, m]``: ``[*B, N]``."""
-        value, jac, hess = self.anchor_value, self.anchor_jacobian, self.anchor_hessian
-        if weight is not None:  # contract the heads first: n and n^2 numbers per head
-            value, jac = weight @ value, weight @ jac
-            hess = None if hess is None else torch.einsum("nm,mij->nij", weight, hess)
-        chart = chart.to(jac.dtype)
-        out = value + chart @ jac.transpose(0, 1)
-        if hess is not None:
-            out = out + 0.5 * torch.einsum("...i,kij,...j->...k", chart, hess, chart)
-        return out
 
     @property
     def fused(self) -> bool:
@@ -232,9 +153,12 @@ class SpectralCritic(nn.Module):
         This part has no trainable parameter; :meth:`head_values` applies the heads.
         """
         next_state, z = self.features.next_state_and_point(state, action)
-        psi = self._normalized(self.features.feature_map(z))
-        if self.goal_anchor:
-            psi = psi - self._anchor_terms(self.goal_chart(next_state))
+        psi = self.features.feature_map(z)
+        if self.normalize and self.heads > 1:
+            blocks = psi.reshape(*psi.shape[:-1], self.heads, -1)
+            psi = nn.functional.layer_norm(blocks, (blocks.shape[-1],)).reshape(psi.shape)
+        elif self.normalize:
+            psi = nn.functional.layer_norm(psi, (psi.shape[-1],))
         return psi, self._known(state, action, next_state, psi.dtype)
 
     def _known(
@@ -325,8 +249,6 @@ class SpectralCritic(nn.Module):
         u = normalized_fourier_heads(
             z.to(features.omega.dtype), features.omega, features.phase, weight, bias[:, 0]
         )
-        if self.goal_anchor:  # the heads on the anchored features: w^T psi~ = w^T psi - ...
-            u = u - self._anchor_terms(self.goal_chart(next_state), weight).to(u.dtype)
         known = self._known(state, action, next_state, u.dtype)
         return (known.unsqueeze(-1) + self.discount * u).movedim(-1, 0)
 

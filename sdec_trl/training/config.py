@@ -323,11 +323,6 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         value_prior_floor: with ``value_prior``, clip ``V_0`` below at this negative value (in
             the system's reward units): the quadratic where the linearisation holds, flat
             beyond (``None``: no clip).
-        goal_anchor: the order (0, 1 or 2) to which the spectral critic's fitted part of the
-            value is flat at the system's goal (:class:`~sdec_trl.modules.SpectralCritic`'s
-            ``goal_anchor``): 1, zero value and gradient there, so no steady-state offset of the
-            greedy action at the goal comes from the fit; 2 (with ``value_prior``), also zero
-            curvature, the critic the prior's (the LQR's) to second order at the goal; 0 off.
         value_cap: clip the target critic's next-state value at the largest discounted return
             the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (``reward_scale *
             reward_max`` for a negative bound where episodes can end; 0 for the built-in
@@ -390,7 +385,6 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     critic_fit_anchor: str = "zero"
     value_prior: bool = False
     value_prior_floor: float | None = None
-    goal_anchor: int = 0
     value_cap: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -432,18 +426,6 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             raise ValueError(
                 "value_prior adds a known value beside the spectral critic's linear heads; the "
                 "MLP critic (features='mlp') has none: use value_prior=False."
-            )
-        if self.goal_anchor not in (0, 1, 2):
-            raise ValueError(f"goal_anchor must be 0, 1 or 2, got {self.goal_anchor!r}.")
-        if self.goal_anchor and self.features == "mlp":
-            raise ValueError(
-                "goal_anchor removes Taylor terms from the spectral critic's features; the MLP "
-                "critic (features='mlp') has none: use goal_anchor=0."
-            )
-        if self.goal_anchor == 2 and not self.value_prior:
-            raise ValueError(
-                "goal_anchor=2 leaves the value's curvature at the goal to the value prior: it "
-                "needs value_prior=True (or use goal_anchor=1)."
             )
         if self.critic_ridge and self.features == "mlp":
             raise ValueError(

@@ -62,7 +62,6 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
             reward_scale=config.reward_scale,
             heads=heads,
             value_prior=prior,
-            goal_anchor=config.goal_anchor,
         )
         in_keys = ["state", "action"]
     qvalue = TensorDictModule(critic, in_keys=in_keys, out_keys=["state_action_value"]).to(device)
