@@ -91,9 +91,11 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # best / last -1.09 / -1.22 and -0.75 / -1.86 against -3.28 / -4.35 and -1.26 / -2.13
         # at sigma 0, -6.11 / -7.13 and -2.80 / -2.80 against -5.50 / -5.50 and -2.91 / -2.91
         # at sigma 1; on the protocol, chosen, -1.16 / -2.80, last checkpoints -3.28 / -3.35
-        # (finding 25)
+        # (finding 25). And learning rates decaying to 0.1x over the run (lr_decay): on
+        # validation starts at 40k (own seeds 3, 4, sigma 0 and 1) mean best / last -2.09 /
+        # -4.05 against -2.57 / -5.06, three of four last checkpoints better (finding 26)
         "quadrotor2d": {
-            "rff": dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0),
+            "rff": dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0, lr_decay=0.1),
             "nystrom": dict(_DRONE_COSTED),
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
