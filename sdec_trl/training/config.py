@@ -335,8 +335,9 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             ``critic_lr`` and ``alpha_lr`` falls from its value to ``lr_decay`` times it along
             a half cosine over the run's ``total_steps`` frames,
             ``lr_t = lr (d + (1 - d) (1 + cos(pi t / T)) / 2)``; 1 keeps them constant (SAC's).
-            On the drone's recipe a decay to 0.1 does not stop the late wander of the policy
-            (benchmarks/RESULTS.md, findings 19 and 26), so no recipe uses it.
+            A decay to 0.1 does not stop the drone's late wander, but at 40k steps it makes it
+            smaller; the drone's random-feature recipe uses it (benchmarks/RESULTS.md,
+            findings 19 and 26).
         alpha_init: initial temperature.
         target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
             ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic
