@@ -93,7 +93,9 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # at sigma 1; on the protocol, chosen, -1.16 / -2.80, last checkpoints -3.28 / -3.35
         # (finding 25). And learning rates decaying to 0.1x over the run (lr_decay): on
         # validation starts at 40k (own seeds 3, 4, sigma 0 and 1) mean best / last -2.09 /
-        # -4.05 against -2.57 / -5.06, three of four last checkpoints better (finding 26)
+        # -4.05 against -2.57 / -5.06, three of four last checkpoints better; on the protocol
+        # (3 seeds, 40k, chosen) -1.02 / -3.23 against -1.16 / -2.80, last -1.55 / -3.63
+        # against -3.28 / -3.35 (finding 26)
         "quadrotor2d": {
             "rff": dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0, lr_decay=0.1),
             "nystrom": dict(_DRONE_COSTED),
