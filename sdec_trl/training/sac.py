@@ -281,15 +281,16 @@ _TERMS = (
 
 def lr_factor(frames: int, total: int, final: float) -> float:
     """The learning rates' factor after ``frames`` of ``total``: ``1`` at the start, ``final``
-    at the end, along a half cosine (``SACConfig.lr_decay``); constant 1 for ``final = 1``.
+    at the end, along a half cosine (``SACConfig.lr_decay``); exactly 1 throughout for
+    ``final = 1``.
 
     Examples:
         >>> from sdec_trl.training.sac import lr_factor
         >>> [round(lr_factor(t, 100, 0.1), 3) for t in (0, 50, 100, 150)]
         [1.0, 0.55, 0.1, 0.1]
+        >>> {lr_factor(t, 100, 1.0) for t in range(0, 101, 7)}
+        {1.0}
     """
-    if final == 1.0:
-        return 1.0
     progress = min(max(frames / total, 0.0), 1.0)
     return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
