@@ -356,6 +356,29 @@ def test_recipes_apply_before_the_flags(monkeypatch):
         recipes.make_config("sac", num_featurs=3)
 
 
+def test_the_drones_nystrom_recipe_draws_landmarks_that_cover_the_hover():
+    # drawn from the observation box, 512 landmarks reproduce about 2 % of the kernel about
+    # the hover (finding 28); the recipe's box about the "near" region reproduces most of it
+    from sdec_trl.systems.quadrotor2d import HOVER_STATE
+    from sdec_trl.training.components import make_features
+    from sdec_trl.training.recipes import make_config
+
+    system = make_system("quadrotor2d")
+    gen = torch.Generator().manual_seed(0)
+    spread = torch.tensor([0.4, 1.0, 0.4, 1.0, 0.4, 2.0])
+    state = torch.tensor(HOVER_STATE) + (torch.rand(256, 6, generator=gen) - 0.5) * spread
+    action = torch.zeros(256, 2)
+    captured = {}
+    for name, box in (
+        ("recipe", {}),
+        ("observation box", dict(landmark_low=None, landmark_high=None)),
+    ):
+        config = make_config("sac", system="quadrotor2d", features="nystrom", **box)
+        features = make_features(config, system)
+        captured[name] = features.coverage(state, action)["kernel_captured"]
+    assert captured["recipe"] > 0.8 and captured["observation box"] < 0.1, captured
+
+
 def test_the_cli_trains_with_the_systems_recipe_and_flags_override_it(tmp_path):
     from sdec_trl.training.recipes import recipe
 

@@ -223,6 +223,25 @@ def test_nystrom_kernel_matrix_of_far_next_states_has_no_subnormal_entries():
 
 # ---------------------------------------------------------------------------- Nystrom
 @pytest.mark.parametrize("alpha", [0.0, 0.4])
+def test_nystrom_coverage_reports_the_share_of_the_kernel_its_features_reproduce(alpha):
+    system = plane_system()  # landmarks in [-1, 1]^2
+    nys = NystromFeatures(
+        system, 120, num_landmarks=120, bandwidth=0.25, alpha=alpha, seed=0, dtype=torch.float64
+    )
+    gen = torch.Generator().manual_seed(1)
+    action = torch.zeros(256, 1)
+    near = 0.6 * (torch.rand(256, 2, generator=gen) - 0.5)  # f(s, a) well inside the box
+    far = near + 4.0  # f(s, a) some 12 bandwidths beyond every landmark
+    inside, outside = nys.coverage(near, action), nys.coverage(far, action)
+    assert inside["kernel_captured"] > 0.95 and inside["outside_box"] == 0.0
+    assert outside["kernel_captured"] < 1e-6 and outside["outside_box"] == 1.0
+    # it is the mean |varphi(x)|^2, and k_alpha(x, x) = 1
+    x = nys.next_point(near, action) / (1.0 - alpha**2)
+    want = nys.kernel_features(x).pow(2).sum(-1).mean()
+    assert inside["kernel_captured"] == pytest.approx(float(want), rel=1e-8)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.4])
 def test_nystrom_with_m_equal_n_is_exact_on_the_landmarks(alpha):
     system = plane_system()
     # 120 landmarks in [-1, 1]^2 at bandwidth 0.25: the Gram matrix is well conditioned (> 1e-10)

@@ -70,6 +70,15 @@ REGULARISING_ACTION_COST = 1e-3
 #: the ``"near"`` failure region: ``|px|``, ``|pz - 0.5|``, ``|theta|``, ``|theta_dot|`` limits
 NEAR_LIMITS = (0.5, 0.5, math.radians(45.0), 10.0)
 FAILURE_REGIONS = ("authors", "near")
+#: a box of observations ``[px, px_dot, pz, pz_dot, cos theta, sin theta, theta_dot]`` about the
+#: ``"near"`` region (its position, attitude and rate limits; speeds within 2 m/s, a choice, not
+#: tuned): where the Nystrom landmarks of the drone's recipe lie. The observation box is 1,400
+#: times as large in volume, so 512 landmarks drawn from it leave the hover almost uncovered
+#: (benchmarks/RESULTS.md, finding 28)
+NEAR_OBSERVATION_BOX = (
+    (-0.5, -2.0, 0.0, -2.0, 0.7, -0.71, -10.0),
+    (0.5, 2.0, 1.0, 2.0, 1.0, 0.71, 10.0),
+)
 
 
 def failed(state):

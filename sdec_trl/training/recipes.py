@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from sdec_trl.systems.quadrotor2d import NEAR_OBSERVATION_BOX
 from sdec_trl.training.config import TrainConfig
 from sdec_trl.training.registry import get_algorithm
 
@@ -98,7 +99,19 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # against -3.28 / -3.35 (finding 26)
         "quadrotor2d": {
             "rff": dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0, lr_decay=0.1),
-            "nystrom": dict(_DRONE_COSTED),
+            # Nystrom: the random features' recipe with its landmarks drawn from a box about the
+            # "near" region instead of the observation box (1,400 times the volume), where 512
+            # landmarks leave the hover nearly uncovered (feature rms there 0.005-0.009 against
+            # 0.041); on validation starts (own seeds 3, 4, sigma 0, 20k) best / last -1.23 /
+            # -1.23 and -2.30 / -4.18 against -8.49 / -22.99 and -24.65 / -24.65 (finding 28)
+            "nystrom": dict(
+                _DRONE_COSTED,
+                value_prior=True,
+                target_entropy=-6.0,
+                lr_decay=0.1,
+                landmark_low=NEAR_OBSERVATION_BOX[0],
+                landmark_high=NEAR_OBSERVATION_BOX[1],
+            ),
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
             # -100 the validation starts (--eval-seed 7) give -7.4 and -25.1 at 40k steps (seeds

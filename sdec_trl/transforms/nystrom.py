@@ -210,6 +210,20 @@ class NystromFeatures(SpectralFeatures):
         """The bounding box of the landmarks: outside it the kernel features decay to zero."""
         return self.landmarks.amin(0), self.landmarks.amax(0)
 
+    @torch.no_grad()
+    def coverage(self, state: torch.Tensor, action: torch.Tensor) -> dict[str, float]:
+        """The base diagnostics and ``kernel_captured``, the mean of ``|varphi(x)|^2 /
+        k_alpha(x, x)`` at the batch's points ``x`` (the feature map's kernel argument): the
+        share of the kernel the rank-``m`` truncation reproduces there, near 1 where the
+        landmarks cover the points, near 0 far from all of them (their features are then
+        nearly zero, whatever the box says)."""
+        out = super().coverage(state, action)
+        z = self.next_point(state, action).to(self.landmarks.dtype)
+        x = z if self.alpha == 0.0 else z * (1.0 / (1.0 - self.alpha**2))
+        phi = self.kernel_features(x.reshape(-1, x.shape[-1])).to(torch.float64)
+        out["kernel_captured"] = float(phi.pow(2).sum(-1).mean())  # k_alpha(x, x) = 1
+        return out
+
     def gram(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The exact kernel ``k_alpha(x_i, y_j)`` this truncation approximates."""
         return k_alpha(self.standardize(x), self.standardize(y), self.alpha, self.bandwidth)
