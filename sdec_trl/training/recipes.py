@@ -87,7 +87,8 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # LQR's from the first update; on the protocol (3 seeds, 40k, chosen on validation
         # starts, before the target entropy below) -1.61 / -2.63 against -3.91 / -4.47, last
         # checkpoints -1.99 / -3.22 against -9.86 / -9.26 (finding 25); with Nystrom features
-        # it does not help (-77 / -251 at 20k on validation starts, seeds 1, 2, sigma 0). And
+        # on landmarks from the observation box it did not help (-77 / -251 at 20k on
+        # validation starts, seeds 1, 2, sigma 0; finding 28 found why). And
         # a lower target entropy (-6, the default -2): on validation starts (seeds 1, 2, 20k)
         # best / last -1.09 / -1.22 and -0.75 / -1.86 against -3.28 / -4.35 and -1.26 / -2.13
         # at sigma 0, -6.11 / -7.13 and -2.80 / -2.80 against -5.50 / -5.50 and -2.91 / -2.91
@@ -101,9 +102,9 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
             "rff": dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0, lr_decay=0.1),
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
             # "near" region instead of the observation box (1,400 times the volume), where 512
-            # landmarks leave the hover nearly uncovered (feature rms there 0.005-0.009 against
+            # landmarks leave the hover nearly uncovered (training feature rms 0.005-0.010 against
             # 0.041); on validation starts (own seeds 3, 4, sigma 0, 20k) best / last -1.23 /
-            # -1.23 and -2.30 / -4.18 against -8.49 / -22.99 and -24.65 / -24.65 (finding 28)
+            # -1.23 and -2.30 / -4.18 against -8.49 / -22.99 and -24.65 / -27.78 (finding 28)
             "nystrom": dict(
                 _DRONE_COSTED,
                 value_prior=True,
