@@ -374,7 +374,11 @@ def test_the_drones_nystrom_recipe_draws_landmarks_that_cover_the_hover():
         ("observation box", dict(landmark_low=None, landmark_high=None)),
     ):
         config = make_config("sac", system="quadrotor2d", features="nystrom", **box)
-        features = make_features(config, system)
+        if box:  # construction warns: the starts are as uncovered as the hover
+            with pytest.warns(UserWarning, match=r"reproduce \d\.\d% of the kernel at system"):
+                features = make_features(config, system)
+        else:  # an error if it warned (filterwarnings = error)
+            features = make_features(config, system)
         captured[name] = features.coverage(state, action)["kernel_captured"]
     assert captured["recipe"] > 0.8 and captured["observation box"] < 0.1, captured
 

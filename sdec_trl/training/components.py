@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import warnings
 
+import torch
+
 from sdec_trl.transforms import NystromFeatures, RandomFourierFeatures
 
 __all__ = ["make_features"]
+
+#: below this share of the kernel at a system's initial states (``kernel_captured``), Nystrom
+#: landmarks miss the region the policy starts in (the drone's observation box: 0.02; every
+#: built-in recipe: 0.26 or more)
+MIN_KERNEL_CAPTURED = 0.1
 
 
 def make_features(config, system, num_features: int | None = None):
@@ -38,4 +45,25 @@ def make_features(config, system, num_features: int | None = None):
         )
     for w in caught:
         warnings.warn(str(w.message), w.category, stacklevel=2)
+    _check_landmark_coverage(features, system, config.seed)
     return features
+
+
+def _check_landmark_coverage(features, system, seed: int, samples: int = 1024) -> None:
+    """Warn when the landmarks leave the system's initial states uncovered (finding 28): far
+    from every landmark the Nystrom features are nearly zero and the critic cannot fit there."""
+    gen = torch.Generator().manual_seed(seed)
+    state = system.sample_initial_state(samples, gen)
+    middle = (system.action_low + system.action_high) / 2.0
+    action = middle.to(state).expand(samples, -1)
+    captured = features.coverage(state, action)["kernel_captured"]
+    if captured < MIN_KERNEL_CAPTURED:
+        warnings.warn(
+            f"NystromFeatures: the landmarks reproduce {captured:.1%} of the kernel at system "
+            f"{system.name!r}'s initial states (features there are nearly zero): the landmark "
+            "box is far larger than the region visited. Draw them from a box about that region "
+            "(landmark_low / landmark_high, --landmark-low / --landmark-high), use more "
+            "landmarks or a larger bandwidth (benchmarks/RESULTS.md, finding 28).",
+            UserWarning,
+            stacklevel=3,
+        )
