@@ -222,6 +222,22 @@ def test_nystrom_kernel_matrix_of_far_next_states_has_no_subnormal_entries():
 
 
 # ---------------------------------------------------------------------------- Nystrom
+def test_nystrom_coverage_box_is_the_box_the_landmarks_were_drawn_from():
+    # the hover has cos(theta) = 1, on the observation box's face and beyond every drawn
+    # landmark's cosine: it is inside the box the landmarks cover
+    system = make_system("quadrotor2d")
+    nys = NystromFeatures(system, 64, num_landmarks=64, seed=0)
+    low, high = nys.coverage_box()
+    torch.testing.assert_close(low.double(), system.observation_low.double())
+    torch.testing.assert_close(high.double(), system.observation_high.double())
+    assert float(nys.landmarks[:, 4].max()) < 1.0
+    hover = system.target_state.expand(8, -1)
+    action = system.target_action.expand(8, -1)
+    assert nys.coverage(hover, action)["outside_box"] == 0.0
+    given = NystromFeatures(system, 64, landmarks=nys.landmarks, seed=0)  # given: their extremes
+    torch.testing.assert_close(given.coverage_box()[1], nys.landmarks.amax(0))
+
+
 @pytest.mark.parametrize("alpha", [0.0, 0.4])
 def test_nystrom_coverage_reports_the_share_of_the_kernel_its_features_reproduce(alpha):
     system = plane_system()  # landmarks in [-1, 1]^2

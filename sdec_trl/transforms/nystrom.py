@@ -112,6 +112,7 @@ class NystromFeatures(SpectralFeatures):
             append_reward=append_reward,
         )
         gen = self._generator()
+        self._sampling_box: tuple[torch.Tensor, torch.Tensor] | None = None  # set for "box"
         x = self._landmarks(num_landmarks, landmarks, landmark_distribution, box, gen)
         n = x.shape[0]
         if num_features > n:
@@ -204,10 +205,16 @@ class NystromFeatures(SpectralFeatures):
                 f"low={low.tolist()}, high={high.tolist()}; pass a finite box=(low, high) or "
                 "landmarks."
             )
+        self._sampling_box = (low, high)
         return low + (high - low) * torch.rand(num_landmarks, d, generator=gen, dtype=torch.float64)
 
     def coverage_box(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The bounding box of the landmarks: outside it the kernel features decay to zero."""
+        """The box the landmarks were drawn from (``"box"``), else their bounding box: outside
+        it the kernel features decay to zero. (The drawn landmarks' own extremes fall short of
+        the box's faces, where points such as ``cos(theta) = 1`` lie.)"""
+        if self._sampling_box is not None:
+            low, high = self._sampling_box
+            return low.to(self.landmarks), high.to(self.landmarks)
         return self.landmarks.amin(0), self.landmarks.amax(0)
 
     @torch.no_grad()
