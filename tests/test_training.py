@@ -421,6 +421,7 @@ def test_the_cli_trains_with_the_systems_recipe_and_flags_override_it(tmp_path):
             ),
         ),
         "quadrotor2d",
+        "quadrotor2d:nystrom",  # its landmarks from the near box (finding 28)
     ],
 )
 def test_each_recipe_beats_the_zero_action_in_a_short_run(tmp_path, system):
@@ -428,7 +429,11 @@ def test_each_recipe_beats_the_zero_action_in_a_short_run(tmp_path, system):
 
     from sdec_trl.training.recipes import make_config
 
-    config = make_config("sac", system=system, total_steps=20_000, eval_every=20_000, threads=1)
+    system, _, features = system.partition(":")  # "system" or "system:feature kind"
+    kind = {"features": features} if features else {}
+    config = make_config(
+        "sac", system=system, total_steps=20_000, eval_every=20_000, threads=1, **kind
+    )
     summary = SACTrainer(config, tmp_path / "run", progress=False).train()
     width = make_system(system).action_dim
     zero = TensorDictModule(
