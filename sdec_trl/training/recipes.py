@@ -31,6 +31,9 @@ _DRONE_COSTED = {
     "failure_region": "near",
 }
 
+#: the drone's random-feature recipe (findings 25 and 26; why, at its entry below)
+_DRONE_RFF = dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0, lr_decay=0.1)
+
 #: ``algo -> system -> feature kind (or "*") -> settings``.
 RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "sac": {
@@ -99,17 +102,14 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # (3 seeds, 40k, chosen) -1.02 / -3.23 against -1.16 / -2.80, last -1.55 / -3.63
         # against -3.28 / -3.35 (finding 26)
         "quadrotor2d": {
-            "rff": dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0, lr_decay=0.1),
+            "rff": _DRONE_RFF,
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
             # "near" region instead of the observation box (1,400 times the volume), where 512
             # landmarks leave the hover nearly uncovered (training feature rms 0.005-0.010 against
             # 0.041); on validation starts (own seeds 3, 4, sigma 0, 20k) best / last -1.23 /
             # -1.23 and -2.30 / -4.18 against -8.49 / -22.99 and -24.65 / -27.78 (finding 28)
             "nystrom": dict(
-                _DRONE_COSTED,
-                value_prior=True,
-                target_entropy=-6.0,
-                lr_decay=0.1,
+                _DRONE_RFF,
                 landmark_low=NEAR_OBSERVATION_BOX[0],
                 landmark_high=NEAR_OBSERVATION_BOX[1],
             ),

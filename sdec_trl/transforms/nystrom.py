@@ -112,8 +112,9 @@ class NystromFeatures(SpectralFeatures):
             append_reward=append_reward,
         )
         gen = self._generator()
-        self._sampling_box: tuple[torch.Tensor, torch.Tensor] | None = None  # set for "box"
-        x = self._landmarks(num_landmarks, landmarks, landmark_distribution, box, gen)
+        x, self._sampling_box = self._landmarks(
+            num_landmarks, landmarks, landmark_distribution, box, gen
+        )
         n = x.shape[0]
         if num_features > n:
             raise ValueError(
@@ -145,7 +146,8 @@ class NystromFeatures(SpectralFeatures):
         self.register_buffer("eigenvalues", eigvals)
         self.register_buffer("projection", (eigvecs / eigvals.sqrt()).to(dtype))
 
-    def _landmarks(self, num_landmarks, landmarks, distribution, box, gen) -> torch.Tensor:
+    def _landmarks(self, num_landmarks, landmarks, distribution, box, gen):
+        """``(landmarks, (low, high))`` with the box they were drawn from, or ``None``."""
         d = self.obs_dim
         if landmarks is not None:
             x = torch.as_tensor(landmarks).detach().to("cpu", torch.float64)
@@ -160,7 +162,7 @@ class NystromFeatures(SpectralFeatures):
                 )
             if not bool(torch.isfinite(x).all()):
                 raise ValueError("landmarks must be finite.")
-            return x
+            return x, None
         if (
             isinstance(num_landmarks, bool)
             or not isinstance(num_landmarks, int)
@@ -178,7 +180,7 @@ class NystromFeatures(SpectralFeatures):
             x = sample_p_alpha(num_landmarks, d, self.alpha, self.bandwidth, gen)
             if self.coordinate_scale is not None:  # drawn in z / c, returned in z
                 x = x * self.coordinate_scale
-            return x
+            return x, None
         if distribution != "box":
             raise ValueError(
                 f"landmark_distribution must be one of {_LANDMARK_DISTRIBUTIONS}, got {distribution!r}."
@@ -205,8 +207,8 @@ class NystromFeatures(SpectralFeatures):
                 f"low={low.tolist()}, high={high.tolist()}; pass a finite box=(low, high) or "
                 "landmarks."
             )
-        self._sampling_box = (low, high)
-        return low + (high - low) * torch.rand(num_landmarks, d, generator=gen, dtype=torch.float64)
+        x = low + (high - low) * torch.rand(num_landmarks, d, generator=gen, dtype=torch.float64)
+        return x, (low, high)
 
     def coverage_box(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The box the landmarks were drawn from (``"box"``), else their bounding box: outside
@@ -217,19 +219,17 @@ class NystromFeatures(SpectralFeatures):
             return low.to(self.landmarks), high.to(self.landmarks)
         return self.landmarks.amin(0), self.landmarks.amax(0)
 
-    @torch.no_grad()
-    def coverage(self, state: torch.Tensor, action: torch.Tensor) -> dict[str, float]:
-        """The base diagnostics and ``kernel_captured``, the mean of ``|varphi(x)|^2 /
-        k_alpha(x, x)`` at the batch's points ``x`` (the feature map's kernel argument): the
-        share of the kernel the rank-``m`` truncation reproduces there, near 1 where the
-        landmarks cover the points, near 0 far from all of them (their features are then
-        nearly zero, whatever the box says)."""
-        out = super().coverage(state, action)
-        z = self.next_point(state, action).to(self.landmarks.dtype)
-        x = z if self.alpha == 0.0 else z * (1.0 / (1.0 - self.alpha**2))
-        phi = self.kernel_features(x.reshape(-1, x.shape[-1])).to(torch.float64)
-        out["kernel_captured"] = float(phi.pow(2).sum(-1).mean())  # k_alpha(x, x) = 1
-        return out
+    def _point_diagnostics(self, z: torch.Tensor) -> dict[str, float]:
+        """``kernel_captured``: the mean of ``|varphi(x)|^2 / k_alpha(x, x)`` over the points'
+        kernel arguments ``x``, the share of the kernel the rank-``m`` truncation reproduces
+        there: near 1 where the landmarks cover the points, near 0 far from all of them (their
+        features are then nearly zero, whatever the box says)."""
+        phi = self.kernel_features(self._kernel_argument(z)).to(torch.float64)
+        return {"kernel_captured": float(phi.pow(2).sum(-1).mean())}  # k_alpha(x, x) = 1
+
+    def _kernel_argument(self, z: torch.Tensor) -> torch.Tensor:
+        """The point ``x`` whose kernel features ``psi_nys(z)`` scales: ``z / (1 - alpha^2)``."""
+        return z if self.alpha == 0.0 else z * (1.0 / (1.0 - self.alpha**2))
 
     def gram(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The exact kernel ``k_alpha(x_i, y_j)`` this truncation approximates."""
@@ -248,8 +248,8 @@ class NystromFeatures(SpectralFeatures):
 
     def feature_map(self, z: torch.Tensor) -> torch.Tensor:
         """``psi_nys(z)`` of eq. ``alg_phi_nystrom_defn``: ``[*B, obs_dim] -> [*B, m]``."""
+        psi = self.kernel_features(self._kernel_argument(z))
         if self.alpha == 0.0:
-            return self.kernel_features(z)
-        psi = self.kernel_features(z * (1.0 / (1.0 - self.alpha**2)))
+            return psi
         scale = feature_scale(self.standardize(z.to(psi.dtype)), self.alpha, self.bandwidth)
         return psi * scale.unsqueeze(-1)

@@ -159,7 +159,8 @@ class SpectralFeatures(Transform):
             ``outside_box``: the fraction of points outside :meth:`coverage_box` (NaN without
             one); ``z_std_min`` / ``z_std_max``: the smallest and largest per-coordinate
             standard deviation of ``z`` in bandwidths (a coordinate far below one is invisible
-            to the kernel, one far above it is aliased); ``feature_rms``: ``|psi| / sqrt(m)``.
+            to the kernel, one far above it is aliased); ``feature_rms``: ``|psi| / sqrt(m)``;
+            and what :meth:`_point_diagnostics` of the feature kind adds.
         """
         z = self.next_point(state, action).to(torch.float64)
         flat = z.reshape(-1, z.shape[-1])
@@ -177,7 +178,13 @@ class SpectralFeatures(Transform):
             "z_std_min": float(std.min()),
             "z_std_max": float(std.max()),
             "feature_rms": float(rms),
+            **self._point_diagnostics(flat),
         }
+
+    def _point_diagnostics(self, z: torch.Tensor) -> dict[str, float]:
+        """Diagnostics of a feature kind at the points ``z`` (``[N, obs_dim]``) of
+        :meth:`coverage`; none here."""
+        return {}
 
     def phi(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The transform's output for ``(state, action)``: ``[psi, r]`` or ``psi``."""
