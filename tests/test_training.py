@@ -1,5 +1,6 @@
 """The SAC training pipeline: learning, exact resume, run-folder safety, divergence, the CLI."""
 
+import itertools
 import json
 import math
 import os
@@ -544,5 +545,86 @@ def test_the_drones_training_cost_and_failure_region_reach_the_training_system_o
         assert not trainer.eval_system.has_termination  # the protocol is unchanged
         assert float(trainer.eval_system.reward(tilted, hover)) == 0.0  # the drone's own reward
         assert float(trainer.train_system.reward(tilted, hover)) < -0.2  # 30 x 0.01 x 0.9^2
+    finally:
+        trainer.close()
+
+
+def test_training_cost_final_is_checked_at_construction():
+    drone = dict(system="quadrotor2d", terminate=True, failure_region="near")
+    with pytest.raises(ValueError, match="needs training_cost > 0"):
+        SACConfig(**drone, training_cost_final=30.0)
+    with pytest.raises(ValueError, match=r"training_cost_final must lie in \(0, 300\]"):
+        SACConfig(**drone, training_cost=300.0, training_cost_final=600.0)
+    with pytest.raises(ValueError, match="training_cost_final must lie in"):
+        SACConfig(**drone, training_cost=300.0, training_cost_final=0.0)
+    with pytest.raises(ValueError, match="use n_steps=1"):
+        SACConfig(**drone, training_cost=300.0, training_cost_final=30.0, n_steps=3)
+    for bad in ((0.5, 0.5), (0.2, 1.5), (0.2,), (-0.1, 0.5)):
+        with pytest.raises(ValueError, match=r"training_cost_anneal must be two fractions"):
+            SACConfig(**drone, training_cost=300.0, training_cost_anneal=bad)
+    cfg = SACConfig(
+        **drone,
+        total_steps=10_000,
+        training_cost=300.0,
+        training_cost_final=30.0,
+        training_cost_anneal=[0.2, 0.6],
+    )
+    costs = [cfg.training_cost_at(t) for t in range(0, 10_001, 500)]
+    assert costs[:5] == [300.0] * 5 and costs[12:] == [pytest.approx(30.0)] * 9
+    assert all(a > b for a, b in itertools.pairwise(costs[4:13]))  # falls in between
+    assert costs[8] == pytest.approx(300.0 * 0.1**0.5)  # geometric: the midpoint is sqrt(c0 c1)
+    assert SACConfig(**drone, training_cost=300.0).training_cost_at(10**6) == 300.0
+
+
+def test_an_annealed_training_cost_relabels_the_samples_and_moves_the_value_prior(tmp_path):
+    """The replay buffer holds frames of every cost: each sampled step's reward is recomputed at
+    the current cost (at the collection's cost it reproduces the stored reward exactly, failed
+    steps included), and the value prior is the LQR of the current cost in the critic and in
+    its target."""
+    from sdec_trl.baselines import lqr_value_prior, lqr_weights
+
+    trainer = _drone_trainer(
+        tmp_path,
+        sigma=1.0,
+        failure_region="near",
+        failure_reward=-300.0,
+        training_cost=300.0,
+        training_cost_final=30.0,
+        training_cost_anneal=(0.5, 0.9),
+        value_prior=True,
+        warmup_steps=500,
+    )
+    try:
+        trainer.train_round()
+        assert trainer._cost == 300.0
+        trainer.train()
+        stored = trainer.replay_buffer.storage[: len(trainer.replay_buffer)]
+        failed = stored.get(("next", "terminated")).squeeze(-1)
+        assert failed.any() and not failed.all()
+        options = dict(sigma=1.0, terminate=True, failure_reward=-300.0, failure_region="near")
+        assert trainer._cost == 30.0
+        relabelled = trainer._relabel(stored.clone()).get(("next", "reward")).squeeze(-1)
+        assert (relabelled[failed] == -300.0).all()
+        system = make_system("quadrotor2d", training_cost=30.0, **options)
+        state, action = stored.get("state")[~failed], stored.get("action")[~failed]
+        torch.testing.assert_close(relabelled[~failed], system.reward(state, action))
+        # the first 500 frames were collected at c = 300: relabelled at 300 they are unchanged
+        trainer._cost_system = make_system("quadrotor2d", training_cost=300.0, **options)
+        early = stored[:500]
+        torch.testing.assert_close(
+            trainer._relabel(early.clone()).get(("next", "reward")), early.get(("next", "reward"))
+        )
+        P = lqr_value_prior(system, **lqr_weights(system)).P
+        start = make_system("quadrotor2d", training_cost=300.0, **options)
+        assert float(lqr_value_prior(start, **lqr_weights(start)).P.norm()) > 1.5 * float(P.norm())
+        for params in (
+            trainer.loss.qvalue_network_params,
+            trainer.loss.target_qvalue_network_params,
+        ):
+            torch.testing.assert_close(
+                params.get(("module", "value_prior", "P")), P.expand(2, 6, 6)
+            )
+        costs = read_scalar(trainer.run.path, "train/training_cost")
+        assert costs[0][1] == 300.0 and costs[-1][1] == pytest.approx(30.0)
     finally:
         trainer.close()

@@ -323,6 +323,19 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         value_prior_floor: with ``value_prior``, clip ``V_0`` below at this negative value (in
             the system's reward units): the quadratic where the linearisation holds, flat
             beyond (``None``: no clip).
+        training_cost_final: anneal the drone's ``training_cost`` ``c`` to this value (in
+            ``(0, training_cost]``; ``None``: constant): ``c`` falls geometrically from
+            ``training_cost`` to ``training_cost_final`` between the fractions
+            ``training_cost_anneal`` of ``total_steps``. The cost makes the hover learnable
+            (finding 17) and biases its optimum (the LQR of ``c = 300`` scores -2.26 on the
+            drone's own reward at sigma 1, of ``c = 100`` -1.80, finding 25): learnt at a large
+            ``c``, the policy then follows a smaller one. Every sampled minibatch's rewards are
+            recomputed at the current ``c`` (the replay buffer holds frames of every ``c``),
+            and a ``value_prior`` follows ``c`` (the LQR of the current cost). Needs
+            ``n_steps = 1`` and a built-in system (the training reward is rebuilt by name).
+        training_cost_anneal: ``(start, end)``, fractions of ``total_steps`` with ``0 <= start
+            < end <= 1``: ``c`` is ``training_cost`` until ``start``, ``training_cost_final``
+            from ``end`` on.
         value_cap: clip the target critic's next-state value at the largest discounted return
             the rewards allow, ``reward_scale * reward_max / (1 - gamma)`` (``reward_scale *
             reward_max`` for a negative bound where episodes can end; 0 for the built-in
@@ -386,6 +399,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     critic_fit_anchor: str = "zero"
     value_prior: bool = False
     value_prior_floor: float | None = None
+    training_cost_final: float | None = None
+    training_cost_anneal: tuple[float, float] = (0.25, 0.75)
     value_cap: bool = False
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -423,6 +438,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
                     "needs value_prior=True."
                 )
             check_real("value_prior_floor", self.value_prior_floor, high=0.0, high_open=True)
+        self._check_cost_anneal()
         if self.value_prior and self.features == "mlp":
             raise ValueError(
                 "value_prior adds a known value beside the spectral critic's linear heads; the "
@@ -473,6 +489,54 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             check_real("target_entropy", self.target_entropy)
         check_int("warmup_steps", self.warmup_steps, 0)
         self._check_some_update_runs()
+
+    def _check_cost_anneal(self) -> None:
+        anneal = self.training_cost_anneal
+        if not (
+            isinstance(anneal, tuple | list)
+            and len(anneal) == 2
+            and all(isinstance(x, int | float) and math.isfinite(x) for x in anneal)
+            and 0.0 <= anneal[0] < anneal[1] <= 1.0
+        ):
+            raise ValueError(
+                "training_cost_anneal must be two fractions (start, end) of total_steps with "
+                f"0 <= start < end <= 1, got {anneal!r}."
+            )
+        self.training_cost_anneal = (float(anneal[0]), float(anneal[1]))
+        final = self.training_cost_final
+        if final is None:
+            return
+        if not self.training_cost:
+            raise ValueError(
+                f"training_cost_final={final!r} anneals the training cost: it needs "
+                "training_cost > 0 (the cost it starts from)."
+            )
+        check_real("training_cost_final", final, low=0.0, high=self.training_cost, low_open=True)
+        if self.n_steps != 1:
+            raise ValueError(
+                f"training_cost_final recomputes each sampled step's reward at the current cost; "
+                f"the n-step sums of n_steps={self.n_steps} cannot be: use n_steps=1."
+            )
+
+    def training_cost_at(self, frames: int) -> float:
+        """The training cost ``c`` after ``frames``: ``training_cost`` without an anneal,
+        else geometric from ``training_cost`` to ``training_cost_final`` between the fractions
+        ``training_cost_anneal`` of ``total_steps``.
+
+        Examples:
+            >>> from sdec_trl.training import SACConfig
+            >>> cfg = SACConfig(system="quadrotor2d", total_steps=1000, warmup_steps=0,
+            ...                 training_cost=300.0, training_cost_final=30.0,
+            ...                 training_cost_anneal=(0.2, 0.6))
+            >>> [round(cfg.training_cost_at(t), 1) for t in (0, 200, 400, 600, 900)]
+            [300.0, 300.0, 94.9, 30.0, 30.0]
+        """
+        c0, c1 = self.training_cost, self.training_cost_final
+        if c1 is None:
+            return c0
+        start, end = (f * self.total_steps for f in self.training_cost_anneal)
+        progress = min(max((frames - start) / (end - start), 0.0), 1.0)
+        return c0 * (c1 / c0) ** progress
 
     def _check_some_update_runs(self) -> None:
         """Refuses settings under which training would end without one gradient update."""

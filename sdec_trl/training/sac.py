@@ -25,6 +25,7 @@ from sdec_trl.baselines import lqr_value_prior, lqr_weights
 from sdec_trl.envs import ControlEnv
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, TanhNormalPolicy, make_actor
+from sdec_trl.systems import make_system
 from sdec_trl.training.checkpoint import load_replay_buffer_state, replay_buffer_state
 from sdec_trl.training.components import make_features
 from sdec_trl.training.config import SACConfig
@@ -159,6 +160,17 @@ class SACTrainer(RoundsTrainer):
         # the actor's action rule without a TanhNormal object per call: the same draws and
         # actions (tested), about half the collection cost per frame (benchmarks/RESULTS.md)
         self.build_collector(env, TanhNormalPolicy(self.actor), postproc=postproc)
+        # training_cost_final: the system of the current training cost (its reward relabels
+        # the sampled steps; its LQR is the value prior), set by _anneal_training_cost
+        self._cost: float | None = None
+        self._cost_system = None
+        if cfg.training_cost_final is not None:
+            if self.system_options is None:
+                raise ValueError(
+                    "training_cost_final rebuilds the training reward of a built-in system by "
+                    "name; a user's ControlSystem has no training cost to anneal."
+                )
+            self._in_keys.append(("next", "state"))
         # loss, gradients, Adam and the Polyak update in one (compiled) function
         self._step = FusedUpdate(
             self.loss,
@@ -202,6 +214,8 @@ class SACTrainer(RoundsTrainer):
         groups[1]["lr"] = 0.0 if fitting else factor * cfg.critic_lr
         groups[2]["lr"] = factor * cfg.alpha_lr
         self.replay_buffer.extend(batch.reshape(-1))
+        if cfg.training_cost_final is not None:
+            self._anneal_training_cost()
         if self.frames <= self.warmup_frames or len(self.replay_buffer) < cfg.batch_size:
             return {}
         n = self.updates_due(frames)
@@ -209,7 +223,7 @@ class SACTrainer(RoundsTrainer):
             return {}
         # one draw of n minibatches (i.i.d. with replacement, as n separate draws would be)
         samples = self.replay_buffer.sample(n * cfg.batch_size).select(*self._in_keys)
-        samples = samples.reshape(n, cfg.batch_size)
+        samples = self._relabel(samples).reshape(n, cfg.batch_size)
         first = self.num_updates
         terms = torch.stack([self._update(samples[i]) for i in range(n)])  # [n, len(_TERMS)]
         # one synchronisation per round: a non-finite loss stops training before the next
@@ -232,6 +246,8 @@ class SACTrainer(RoundsTrainer):
             metrics.update({f"train/{k}": v for k, v in fit.items()})
         metrics["train/updates"] = float(self.num_updates)
         metrics["train/lr_factor"] = factor
+        if self._cost is not None:
+            metrics["train/training_cost"] = self._cost
         reward_key = ("next", "original_reward" if cfg.n_steps > 1 else "reward")
         metrics["train/reward_mean"] = float(samples[-1].get(reward_key).mean())
         if self.config.features != "mlp":
@@ -248,7 +264,47 @@ class SACTrainer(RoundsTrainer):
         window = min(cfg.critic_window, stored)
         offsets = torch.randint(window, (cfg.critic_fit_samples,))
         index = (self.frames - window + offsets) % cfg.buffer_size
-        return self.replay_buffer.storage[index].select(*self._in_keys)
+        return self._relabel(self.replay_buffer.storage[index].select(*self._in_keys))
+
+    def _anneal_training_cost(self) -> None:
+        """``training_cost_final``: moves the training cost to
+        :meth:`~sdec_trl.training.SACConfig.training_cost_at` ``(self.frames)`` once it has
+        drifted by 1 % (or reached its end): the training system of that cost (whose reward
+        :meth:`_relabel` uses) is rebuilt and, with ``value_prior``, its LQR cost-to-go
+        replaces the prior's ``P`` in the critic and its target, so the prior stays the LQR of
+        the problem the heads are fitted to."""
+        cfg = self.config
+        cost = cfg.training_cost_at(self.frames)
+        if self._cost is not None:
+            drift = abs(math.log(cost / self._cost))
+            if drift < 0.01 and not (cost == cfg.training_cost_final != self._cost):
+                return
+        self._cost = cost
+        options = dict(self.system_options, training_cost=cost)
+        system = self._cost_system = make_system(cfg.system, cfg.sigma, **options)
+        if cfg.value_prior:
+            prior = lqr_value_prior(system, floor=cfg.value_prior_floor, **lqr_weights(system))
+            key = ("module", "value_prior", "P")
+            with torch.no_grad():
+                for params in (
+                    self.loss.qvalue_network_params,
+                    self.loss.target_qvalue_network_params,
+                ):
+                    params.get(key).copy_(prior.P.expand_as(params.get(key)))
+                self.critic.module.value_prior.P.copy_(prior.P)
+
+    def _relabel(self, samples):
+        """``training_cost_final``: the sampled steps' ``("next", "reward")`` recomputed as the
+        current training system's (the reward of the current cost, the failure reward on a
+        failed step, times ``reward_scale``); the samples unchanged otherwise."""
+        system = self._cost_system
+        if system is None:
+            return samples
+        reward = system.reward(samples.get("state"), system.clip_action(samples.get("action")))
+        reward, _ = system.failure_step(reward, samples.get(("next", "state")))
+        scaled = (self.config.reward_scale * reward).unsqueeze(-1)
+        samples.set(("next", "reward"), scaled.to(samples.get(("next", "reward")).dtype))
+        return samples
 
     def algo_state_dict(self) -> dict[str, Any]:
         return {

@@ -169,6 +169,8 @@ class Trainer:
             self.eval_system = make_system(config.system, config.sigma)
         else:
             self.train_system = self.eval_system = system
+        #: the options the training system was made with (None for a user's system)
+        self.system_options = options if system is None else None
         self.frames = 0
         self.elapsed = 0.0
         self.eval_seconds = 0.0
