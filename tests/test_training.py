@@ -628,3 +628,43 @@ def test_an_annealed_training_cost_relabels_the_samples_and_moves_the_value_prio
         assert costs[0][1] == 300.0 and costs[-1][1] == pytest.approx(30.0)
     finally:
         trainer.close()
+
+
+def test_the_averaged_actor_is_the_polyak_average_evaluated_deployed_and_resumed(tmp_path):
+    """actor_average: after each round of n updates the averaged weights move by 1 - (1 -
+    tau)^n toward the actor's; the evaluations, the checkpoint's policy and an exact resume
+    all carry the average, while the data still come from the actor."""
+    from sdec_trl.training.registry import load_run_policy
+
+    with pytest.raises(ValueError, match=r"actor_average must lie in \[0, 1\)"):
+        tiny(actor_average=1.0)
+    tau = 0.05
+    trainer = SACTrainer(tiny(actor_average=tau), tmp_path / "probe", progress=False)
+    try:
+        assert trainer.policy() is trainer.averaged_actor
+        while trainer.num_updates == 0:
+            before = [p.clone() for p in trainer.averaged_actor.parameters()]
+            start = trainer.num_updates
+            trainer.train_round()
+        n = trainer.num_updates - start
+        weight = 1.0 - (1.0 - tau) ** n
+        for old, new, actor in zip(
+            before, trainer.averaged_actor.parameters(), trainer.actor.parameters(), strict=True
+        ):
+            torch.testing.assert_close(new, old + weight * (actor - old))
+            assert not torch.equal(new, actor)
+    finally:
+        trainer.close()
+
+    full = SACTrainer(tiny(actor_average=tau), tmp_path / "full", progress=False)
+    full.train()
+    SACTrainer(tiny(actor_average=tau, total_steps=400), tmp_path / "half", progress=False).train()
+    resumed = SACTrainer(tiny(actor_average=tau), tmp_path / "half", resume=True, progress=False)
+    resumed.train()
+    a, b = full.averaged_actor.state_dict(), resumed.averaged_actor.state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert [e["mean"] for e in full.evaluations] == [e["mean"] for e in resumed.evaluations]
+    policy = load_run_policy(tmp_path / "full")[0]
+    for key, value in policy.state_dict().items():
+        torch.testing.assert_close(value, a[key], rtol=0, atol=0, msg=key)

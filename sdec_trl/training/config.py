@@ -351,6 +351,13 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             A decay to 0.1 does not stop the drone's late wander, but at 40k steps it makes it
             smaller; the drone's random-feature recipe uses it (benchmarks/RESULTS.md,
             findings 19 and 26).
+        actor_average: Polyak-Ruppert averaging of the actor's iterates: ``0`` evaluates and
+            deploys the actor itself; ``tau`` in ``(0, 1)`` keeps an exponential moving average
+            of its weights, ``theta_bar <- theta_bar + (1 - (1 - tau)^n) (theta - theta_bar)``
+            after each round of ``n`` updates (a time constant of about ``1 / tau`` updates),
+            and the evaluations, ``best.pt`` and ``sdec-trl eval`` use the average; the data
+            are still collected by the actor. Meant for policies that wander between
+            checkpoints (benchmarks/RESULTS.md, finding 29).
         alpha_init: initial temperature.
         target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
             ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic
@@ -409,6 +416,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     critic_lr: float = 3e-4
     alpha_lr: float = 3e-4
     lr_decay: float = 1.0
+    actor_average: float = 0.0
     alpha_init: float = 0.1
     target_entropy: float | None = None
     tau: float = 0.005
@@ -485,6 +493,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             check_positive(name, getattr(self, name))
         check_real("tau", self.tau, low=0.0, high=1.0, low_open=True)
         check_real("lr_decay", self.lr_decay, low=0.0, high=1.0, low_open=True)
+        check_real("actor_average", self.actor_average, low=0.0, high=1.0, high_open=True)
         if self.target_entropy is not None:
             check_real("target_entropy", self.target_entropy)
         check_int("warmup_steps", self.warmup_steps, 0)

@@ -11,6 +11,7 @@ checkpoints and the progress bar.
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -171,6 +172,10 @@ class SACTrainer(RoundsTrainer):
                     "name; a user's ControlSystem has no training cost to anneal."
                 )
             self._in_keys.append(("next", "state"))
+        # actor_average: the averaged actor that is evaluated and deployed (None: the actor)
+        self.averaged_actor = None
+        if cfg.actor_average:
+            self.averaged_actor = copy.deepcopy(self.actor).requires_grad_(False)
         # loss, gradients, Adam and the Polyak update in one (compiled) function
         self._step = FusedUpdate(
             self.loss,
@@ -182,7 +187,15 @@ class SACTrainer(RoundsTrainer):
         )
 
     def policy(self):
-        return self.actor
+        return self.actor if self.averaged_actor is None else self.averaged_actor
+
+    def _average_actor(self, updates: int) -> None:
+        """``actor_average``: moves the averaged actor toward the actor, as ``updates`` steps
+        of ``theta_bar <- theta_bar + tau (theta - theta_bar)`` would."""
+        weight = 1.0 - (1.0 - self.config.actor_average) ** updates
+        with torch.no_grad():
+            averaged = list(self.averaged_actor.parameters())
+            torch._foreach_lerp_(averaged, list(self.actor.parameters()), weight)
 
     def _update(self, batch) -> torch.Tensor:
         """One gradient step; returns the detached ``_TERMS`` (checked once per round).
@@ -238,6 +251,8 @@ class SACTrainer(RoundsTrainer):
                 self.run,
             )
         self.collector.update_policy_weights_()
+        if self.averaged_actor is not None:
+            self._average_actor(n)
         metrics = {f"train/{k}": float(v) for k, v in zip(_TERMS, terms.mean(0))}
         if fitting:
             fit = self.loss.fit_critic(
@@ -313,7 +328,11 @@ class SACTrainer(RoundsTrainer):
             "target_updater": self.target_updater.state_dict(),
             "replay_buffer": replay_buffer_state(self.replay_buffer),
             **self.collection_state_dict(),
+            **({} if self.averaged_actor is None else {"averaged_actor": self._averaged_state()}),
         }
+
+    def _averaged_state(self) -> dict[str, torch.Tensor]:
+        return {k: v.clone() for k, v in self.averaged_actor.state_dict().items()}
 
     def load_algo_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
@@ -321,6 +340,8 @@ class SACTrainer(RoundsTrainer):
         self.target_updater.load_state_dict(state["target_updater"])
         load_replay_buffer_state(self.replay_buffer, state["replay_buffer"])
         self.load_collection_state_dict(state)
+        if self.averaged_actor is not None:
+            self.averaged_actor.load_state_dict(state["averaged_actor"])
 
 
 _TERMS = (
@@ -361,6 +382,8 @@ def _trainable(params) -> list[torch.nn.Parameter]:
 
 def _load_sac_policy(parts: dict[str, Any], algo_state: dict[str, Any]) -> None:
     parts["loss"].load_state_dict(algo_state["loss"])
+    if "averaged_actor" in algo_state:  # actor_average: the average is the deployed policy
+        parts["actor"].load_state_dict(algo_state["averaged_actor"])
 
 
 register_algorithm(
