@@ -329,7 +329,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             ``training_cost_anneal`` of ``total_steps``. The cost makes the hover learnable
             (finding 17) and biases its optimum (the LQR of ``c = 300`` scores -2.26 on the
             drone's own reward at sigma 1, of ``c = 100`` -1.80, finding 25): learnt at a large
-            ``c``, the policy then follows a smaller one. Every sampled minibatch's rewards are
+            ``c``, the policy is meant to follow a smaller one (on the drone it does not yet:
+            every annealed run did worse, finding 29; no recipe uses it). Every sampled minibatch's rewards are
             recomputed at the current ``c`` (the replay buffer holds frames of every ``c``),
             and a ``value_prior`` follows ``c`` (the LQR of the current cost). Needs
             ``n_steps = 1`` and a built-in system (the training reward is rebuilt by name).
@@ -357,7 +358,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             after each round of ``n`` updates (a time constant of about ``1 / tau`` updates),
             and the evaluations, ``best.pt`` and ``sdec-trl eval`` use the average; the data
             are still collected by the actor. Meant for policies that wander between
-            checkpoints (benchmarks/RESULTS.md, finding 29).
+            checkpoints; the drone's random-feature recipe uses it (benchmarks/RESULTS.md,
+            finding 30).
         alpha_init: initial temperature.
         target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
             ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic

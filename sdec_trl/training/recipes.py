@@ -100,14 +100,20 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # validation starts at 40k (own seeds 3, 4, sigma 0 and 1) mean best / last -2.09 /
         # -4.05 against -2.57 / -5.06, three of four last checkpoints better; on the protocol
         # (3 seeds, 40k, chosen) -1.02 / -3.23 against -1.16 / -2.80, last -1.55 / -3.63
-        # against -3.28 / -3.35 (finding 26)
+        # against -3.28 / -3.35 (finding 26). And the deployed policy an average of the
+        # actor's iterates (actor_average, a time constant of about 3,300 updates; the training
+        # itself is unchanged): on validation starts (own seeds 3, 4, sigma 0 and 1, 40k) mean
+        # best / last -1.96 / -3.36 against -2.09 / -4.05; sigma 0 -0.84 / -3.27 against -1.23
+        # / -4.80, sigma 1 slightly worse, -3.08 / -3.46 against -2.96 / -3.31 (finding 30)
         "quadrotor2d": {
-            "rff": _DRONE_RFF,
+            "rff": dict(_DRONE_RFF, actor_average=0.0003),
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
             # "near" region instead of the observation box (1,400 times the volume), where 512
             # landmarks leave the hover nearly uncovered (training feature rms 0.005-0.010 against
             # 0.041); on validation starts (own seeds 3, 4, sigma 0, 20k) best / last -1.23 /
-            # -1.23 and -2.30 / -4.18 against -8.49 / -22.99 and -24.65 / -27.78 (finding 28)
+            # -1.23 and -2.30 / -4.18 against -8.49 / -22.99 and -24.65 / -27.78 (finding 28).
+            # Not the averaged actor: mixed on the same runs (best -2.05 and -0.84, last -2.05
+            # and -4.62; finding 30)
             "nystrom": dict(
                 _DRONE_RFF,
                 landmark_low=NEAR_OBSERVATION_BOX[0],
