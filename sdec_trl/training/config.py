@@ -330,10 +330,11 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             (finding 17) and biases its optimum (the LQR of ``c = 300`` scores -2.26 on the
             drone's own reward at sigma 1, of ``c = 100`` -1.80, finding 25): learnt at a large
             ``c``, the policy is meant to follow a smaller one (on the drone it does not yet:
-            every annealed run did worse, finding 29; no recipe uses it). Every sampled minibatch's rewards are
-            recomputed at the current ``c`` (the replay buffer holds frames of every ``c``),
-            and a ``value_prior`` follows ``c`` (the LQR of the current cost). Needs
-            ``n_steps = 1`` and a built-in system (the training reward is rebuilt by name).
+            every annealed run did worse, finding 29; no recipe uses it). Every sampled
+            minibatch's rewards are recomputed at the current ``c`` (the replay buffer holds
+            frames of every ``c``), and a ``value_prior`` follows ``c`` (the LQR of the current
+            cost). Needs ``n_steps = 1`` and a built-in system (the training reward is rebuilt
+            by name).
         training_cost_anneal: ``(start, end)``, fractions of ``total_steps`` with ``0 <= start
             < end <= 1``: ``c`` is ``training_cost`` until ``start``, ``training_cost_final``
             from ``end`` on.

@@ -56,7 +56,7 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         prior = None
         if config.value_prior:
             system.require_target("value_prior (the discounted LQR cost-to-go about the goal)")
-            prior = lqr_value_prior(system, floor=config.value_prior_floor, **lqr_weights(system))
+            prior = _value_prior(config, system)
         critic = SpectralCritic(
             features,
             normalize=config.normalize,
@@ -89,6 +89,12 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
     if config.reward_scale != 1.0:
         scaling = RewardScaling(loc=0.0, scale=config.reward_scale)
     return {"actor": actor, "critic": qvalue, "loss": loss, "reward_transform": scaling}
+
+
+def _value_prior(config: SACConfig, system):
+    """``value_prior``: the discounted LQR cost-to-go of ``system`` with the LQR controller's
+    weights (what the critic is built with, and what an annealed training cost moves it to)."""
+    return lqr_value_prior(system, floor=config.value_prior_floor, **lqr_weights(system))
 
 
 def _value_max(config: SACConfig, system) -> float | None:
@@ -298,7 +304,7 @@ class SACTrainer(RoundsTrainer):
         options = dict(self.system_options, training_cost=cost)
         system = self._cost_system = make_system(cfg.system, cfg.sigma, **options)
         if cfg.value_prior:
-            prior = lqr_value_prior(system, floor=cfg.value_prior_floor, **lqr_weights(system))
+            prior = _value_prior(cfg, system)
             key = ("module", "value_prior", "P")
             with torch.no_grad():
                 for params in (
@@ -328,11 +334,12 @@ class SACTrainer(RoundsTrainer):
             "target_updater": self.target_updater.state_dict(),
             "replay_buffer": replay_buffer_state(self.replay_buffer),
             **self.collection_state_dict(),
-            **({} if self.averaged_actor is None else {"averaged_actor": self._averaged_state()}),
+            **(
+                {}
+                if self.averaged_actor is None
+                else {"averaged_actor": self.averaged_actor.state_dict()}
+            ),
         }
-
-    def _averaged_state(self) -> dict[str, torch.Tensor]:
-        return {k: v.clone() for k, v in self.averaged_actor.state_dict().items()}
 
     def load_algo_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
