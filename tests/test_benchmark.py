@@ -191,7 +191,7 @@ def test_a_killed_benchmark_started_again_skips_finished_trials(tmp_path):
         "lqr",
         "energy",
         "dp",
-        "ilqr-mpc",
+        "cem-mpc",
         "--studies",
         "table",
         "--workers",
@@ -226,7 +226,7 @@ def test_a_killed_benchmark_started_again_skips_finished_trials(tmp_path):
     result = run(
         tmp_path,
         "smoke",
-        methods=["lqr", "energy", "dp", "ilqr-mpc"],
+        methods=["lqr", "energy", "dp", "cem-mpc"],
         studies=["table"],
         workers=2,
         figures=False,
@@ -269,7 +269,7 @@ def test_report_only_writes_the_outputs_of_what_finished(tmp_path, capsys):
     assert "pending pendulum sigma=0 energy seed=0" in out and "1 of 2 trials done, 0 failed" in out
     assert not list(tmp_path.glob("runs/*energy*/trial.json"))  # nothing ran
     table = (tmp_path / "table.md").read_text()
-    assert "| Energy-based | pending" in table and "| LQR | -1104.6" in table
+    assert "| Energy-based | pending" in table and "| LQR | -1101.1" in table
 
 
 def test_the_alpha_sweep_runs_at_bandwidth_1_whatever_the_recipe():

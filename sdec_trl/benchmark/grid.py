@@ -206,7 +206,7 @@ _SMOKE_SAC = {
 }
 #: the scales of ``sdec-trl benchmark --scale``
 SCALES: dict[str, Scale] = {
-    # minutes on 2 cores (the tests): the pendulum only, tiny budgets, 10 episodes
+    # a minute on 2 cores (the tests): the pendulum only, tiny budgets, 4 episodes
     "smoke": Scale(
         systems=("pendulum",),
         sigmas=(0.0, 1.0),
@@ -230,16 +230,16 @@ SCALES: dict[str, Scale] = {
                 "eval_every": 750,
                 "lift_dim": 8,
                 "lift_hidden": (32,),
-                "mpc_horizon": 15,
+                "mpc_horizon": 10,
             },
         },
         controller_options={
             "ilqr": {"max_iter": 10, "initial_guess": "target"},
-            "ilqr-mpc": {"initial_iterations": 10, "horizon": 15},
+            "ilqr-mpc": {"initial_iterations": 5, "horizon": 10},
             "cem-mpc": {"horizon": 15, "samples": 64, "iterations": 2, "elites": 8},
             "dp": {"grid": (41, 41), "actions": 9},
         },
-        eval_episodes=10,
+        eval_episodes=4,
         noise_sigmas=(0.0, 1.0),
         feature_counts=(32, 64),
         feature_systems=(("pendulum", 1.0),),
