@@ -7,8 +7,13 @@ library's ``make_controller("lqr", ...)`` with ``state_cost`` / ``action_cost``)
 for it about the hover, so its return on the drone's own reward is about the best a perfectly
 learned policy of that training problem scores. Finding 19 of benchmarks/RESULTS.md. Prints,
 for each weighting, the return on the starts of ``--eval-seed`` (7, ours) and on the protocol's.
+``--costs C ...`` prints instead, for each training cost ``c``, the LQR of the costed training
+system itself (``make_system("quadrotor2d", sigma, training_cost=c)``, the library's LQR weights
+``lqr_weights``, the one the value prior is built from) scored on the drone's own reward
+(findings 29 and 30).
 
     python benchmarks/drone_cost_bias.py   # about 20 s, one thread
+    python benchmarks/drone_cost_bias.py --costs 0 10 30 60 100 300
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ import torch
 
 from sdec_trl import make_system
 from sdec_trl.baselines import make_controller
+from sdec_trl.baselines.controllers import lqr_weights
+from sdec_trl.baselines.lqr import make_lqr_policy
 from sdec_trl.evaluation import evaluate_policy
 from sdec_trl.systems.quadrotor2d import REGULARISING_ACTION_COST, REGULARISING_STATE_COST
 
@@ -39,8 +46,14 @@ def _weights() -> list[tuple[str, list[float], float]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--eval-seed", type=int, default=7)
+    parser.add_argument(
+        "--costs", type=float, nargs="+", help="training costs c: the costed systems' LQR"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.costs:
+        _costed(args.costs, args.eval_seed)
+        return
     print(
         f"{'sigma':>5s}  {'LQR weights':38s} {'seed ' + str(args.eval_seed):>9s} {'protocol':>9s}"
     )
@@ -51,6 +64,19 @@ def main() -> None:
             ours = evaluate_policy(policy, system, seed=args.eval_seed).mean
             protocol = evaluate_policy(policy, system).mean
             print(f"{sigma:5.1f}  {label:38s} {ours:9.3f} {protocol:9.3f}")
+
+
+def _costed(costs: list[float], eval_seed: int) -> None:
+    """The LQR of each costed training system, on the drone's own reward."""
+    print(f"{'sigma':>5s}  {'c':>6s} {'seed ' + str(eval_seed):>9s} {'protocol':>9s}")
+    for sigma in (0.0, 1.0):
+        system = make_system("quadrotor2d", sigma)
+        for c in costs:
+            costed = make_system("quadrotor2d", sigma, training_cost=c)
+            policy = make_lqr_policy(costed, **lqr_weights(costed))
+            ours = evaluate_policy(policy, system, seed=eval_seed).mean
+            protocol = evaluate_policy(policy, system).mean
+            print(f"{sigma:5.1f}  {c:6g} {ours:9.3f} {protocol:9.3f}")
 
 
 if __name__ == "__main__":
