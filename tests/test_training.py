@@ -665,6 +665,12 @@ def test_the_averaged_actor_is_the_polyak_average_evaluated_deployed_and_resumed
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
     assert [e["mean"] for e in full.evaluations] == [e["mean"] for e in resumed.evaluations]
+    # beside the average, each evaluation scores the actor itself on the same starts
+    logged = read_scalar(full.run.path, "eval/actor_return_mean")
+    assert [v for _, v in logged] == [e["actor_mean"] for e in full.evaluations]
+    assert len(logged) == len(read_scalar(full.run.path, "eval/return_mean"))
+    assert logged[-1][1] == full.evaluate(policy=full.actor).mean
+    assert logged[-1][1] != full.evaluations[-1]["mean"]  # the average is another policy
     policy = load_run_policy(tmp_path / "full")[0]
     for key, value in policy.state_dict().items():
         torch.testing.assert_close(value, a[key], rtol=0, atol=0, msg=key)

@@ -358,7 +358,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             of its weights, ``theta_bar <- theta_bar + (1 - (1 - tau)^n) (theta - theta_bar)``
             after each round of ``n`` updates (a time constant of about ``1 / tau`` updates),
             and the evaluations, ``best.pt`` and ``sdec-trl eval`` use the average; the data
-            are still collected by the actor. Meant for policies that wander between
+            are still collected by the actor, which is evaluated beside the average on the
+            same starts (``eval/actor_return_mean``). Meant for policies that wander between
             checkpoints; the drone's random-feature recipe uses it (benchmarks/RESULTS.md,
             finding 30).
         alpha_init: initial temperature.

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
+import time
 from typing import Any
 
 import torch
@@ -194,6 +195,21 @@ class SACTrainer(RoundsTrainer):
 
     def policy(self):
         return self.actor if self.averaged_actor is None else self.averaged_actor
+
+    def _evaluate_and_log(self):
+        """The evaluation of :class:`~sdec_trl.training.trainer.Trainer`; with
+        ``actor_average``, the actor itself too (the average is what is evaluated, chosen and
+        deployed), on the same starts: ``eval/actor_return_mean`` and the record's
+        ``actor_mean``, so a run shows what the average bought."""
+        result = super()._evaluate_and_log()
+        if self.averaged_actor is not None:
+            t0 = time.perf_counter()
+            with self._phase("evaluation"):
+                actor = self.evaluate(policy=self.actor)
+            self.eval_seconds += time.perf_counter() - t0
+            self.evaluations[-1]["actor_mean"] = actor.mean
+            self.logger.log_scalar("eval/actor_return_mean", actor.mean, step=self.frames)
+        return result
 
     def _average_actor(self, updates: int) -> None:
         """``actor_average``: moves the averaged actor toward the actor, as ``updates`` steps

@@ -272,11 +272,12 @@ class Trainer:
         return self.run.save_checkpoint(state)
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, seed: int | None = None) -> EvaluationResult:
+    def evaluate(self, seed: int | None = None, policy=None) -> EvaluationResult:
         """The protocol of docs/systems.md on the noise-level system, reward scale 1, from
-        the starts of ``seed`` (default: ``config.eval_seed``)."""
+        the starts of ``seed`` (default: ``config.eval_seed``), of ``policy`` (default: the
+        run's evaluated policy, :meth:`policy`)."""
         return evaluate_policy(
-            self.policy(),
+            self.policy() if policy is None else policy,
             self.eval_system,
             num_episodes=self.config.eval_episodes,
             seed=self.config.eval_seed if seed is None else seed,
