@@ -1,10 +1,12 @@
-"""Nystrom build: the randomized eigensolver's variants side by side, with the machine's GEMM.
+"""Nystrom build: the randomized eigensolvers side by side, with the machine's GEMM.
 
 For each case (a system's landmark box, ``n`` landmarks, ``m`` features) it builds the float64
 Gram matrix once and times, interleaved over ``--repeats`` rounds: two passes of subspace
 iteration from a Gaussian sketch, unchecked (``power_iterations=2``, the default before
-2026-12-17), and the checked iteration, the default now (passes until the Ritz residuals are
-within ``tol * lambda_k``, falling back to ``eigh`` where the spectrum decays too slowly). For
+2026-12-17), the checked subspace iteration (passes until the Ritz residuals are within ``tol *
+lambda_k``; the default from 2026-12-17 to 2026-12-22), and the checked block Krylov solver, the
+default now (``"auto"``: blocks until the same test passes, falling back to ``eigh`` where the
+spectrum decays too slowly). For
 each it prints the largest Ritz residual over ``max(lambda_k, 1e-7 lambda_1)`` (the solver's own
 test) and, with ``--exact``, the largest eigenvalue error against ``torch.linalg.eigh`` (slow at
 ``n = 8192``: minutes) and what each solver changes in the Nystrom kernel ``k^(z, z') = k(z, X)
@@ -33,7 +35,8 @@ from sdec_trl.transforms.kernels import top_eigenpairs
 CASES = [("pendulum", 8192, 512), ("pendulum", 8192, 2048), ("quadrotor2d", 4096, 512)]
 SOLVERS = {
     "2 passes": dict(method="randomized", power_iterations=2),
-    "checked": dict(floor=1e-7),
+    "subspace, checked": dict(method="randomized", floor=1e-7),
+    "krylov (default)": dict(floor=1e-7),
 }
 
 

@@ -305,28 +305,47 @@ def test_nystrom_features_are_linearly_independent():
     assert sv.min() / sv.max() > 1e-6
 
 
-def test_randomized_eigensolver_matches_exact():
+@pytest.mark.parametrize("method", ["krylov", "randomized"])
+def test_iterative_eigensolvers_match_exact(method):
     gen = torch.Generator().manual_seed(0)
     x = torch.rand(1500, 3, generator=gen, dtype=torch.float64) * 4 - 2
     gram = gaussian_kernel(x, x, 1.0)
     vals, vecs = top_eigenpairs(gram, 100, method="exact")
     # the residual test: every Ritz residual within 1 % of lambda_k, so each Ritz value
     # within that of an eigenvalue; here lambda_100 / lambda_1 ~ 1e-3
-    r_vals, r_vecs = top_eigenpairs(gram, 100, method="randomized", generator=gen)
+    r_vals, r_vecs = top_eigenpairs(gram, 100, method=method, generator=gen)
     residual = (gram @ r_vecs - r_vecs * r_vals).norm(dim=0)
     assert residual.max() <= 0.01 * r_vals[-1]
     assert ((r_vals - vals).abs() / vals).max() < 1e-3
     torch.testing.assert_close(r_vals[:50], vals[:50], rtol=1e-6, atol=0)
+    torch.testing.assert_close(r_vecs.T @ r_vecs, torch.eye(100, dtype=torch.float64))
     # both give Nystrom approximations of the same quality
     exact_err = (gram - (vecs * vals) @ vecs.T).norm()
     rand_err = (gram - (r_vecs * r_vals) @ r_vecs.T).norm()
     assert rand_err < 1.001 * exact_err
-    # a fixed number of passes, unchecked: two passes resolve the leading half to 1e-7
-    f_vals, _ = top_eigenpairs(gram, 100, method="randomized", power_iterations=2, generator=gen)
-    torch.testing.assert_close(f_vals[:50], vals[:50], rtol=1e-7, atol=0)
+    if method == "randomized":
+        # a fixed number of passes, unchecked: two passes resolve the leading half to 1e-7
+        f_vals, _ = top_eigenpairs(gram, 100, method=method, power_iterations=2, generator=gen)
+        torch.testing.assert_close(f_vals[:50], vals[:50], rtol=1e-7, atol=0)
+    else:
+        # a Krylov space no wider than k is not enough here: the test fails, with a warning
+        with pytest.warns(UserWarning, match="did not converge at width 100 of 100"):
+            top_eigenpairs(gram, 100, method=method, max_width=100, generator=gen)
 
 
-def test_the_randomized_solver_finds_the_leading_eigenvectors_of_a_diagonal_matrix():
+def test_the_krylov_solver_stays_orthonormal_where_the_krylov_space_is_exhausted():
+    # a rank-5 matrix: after the first block every new direction is rounding noise; the
+    # twice-projected QR keeps the basis orthonormal, so the Ritz pairs stay exact
+    y = torch.randn(3000, 5, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    matrix = y @ y.T
+    vals, vecs = top_eigenpairs(matrix, 40, method="krylov", floor=1e-7)
+    exact = torch.linalg.eigvalsh(y.T @ y).flip(0)
+    torch.testing.assert_close(vals[:5], exact, rtol=1e-10, atol=0)
+    assert vals[5:].abs().max() <= 1e-10 * vals[0]
+    torch.testing.assert_close(vecs.T @ vecs, torch.eye(40, dtype=torch.float64))
+
+
+def test_the_iterative_solvers_find_the_leading_eigenvectors_of_a_diagonal_matrix():
     # any set of a diagonal matrix's columns spans an invariant subspace on which the residual
     # test passes exactly: a start from columns of the matrix would return wrong eigenpairs
     # (benchmarks/RESULTS.md, issue 15 item 3); the Gaussian sketch puts every eigenvector in
@@ -335,16 +354,17 @@ def test_the_randomized_solver_finds_the_leading_eigenvectors_of_a_diagonal_matr
     spectrum = 0.7 ** torch.arange(n, dtype=torch.float64)
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
     matrix = torch.diag(spectrum[perm])
-    gen = torch.Generator().manual_seed(1)
-    vals, vecs = top_eigenpairs(matrix, k, method="randomized", generator=gen)
-    torch.testing.assert_close(vals, spectrum[:k], rtol=1e-6, atol=0)
-    assert (matrix @ vecs - vecs * vals).norm(dim=0).max() <= 0.01 * vals[-1]
+    for method in ("krylov", "randomized"):
+        gen = torch.Generator().manual_seed(1)
+        vals, vecs = top_eigenpairs(matrix, k, method=method, generator=gen)
+        torch.testing.assert_close(vals, spectrum[:k], rtol=1e-6, atol=0)
+        assert (matrix @ vecs - vecs * vals).norm(dim=0).max() <= 0.01 * vals[-1]
 
 
 def test_a_slowly_decaying_spectrum_falls_back_to_the_exact_solver():
     # eigenvalues 1 / (1 + i / 50) (lambda_200 = lambda_1 / 5, as slow as on a 7-D landmark
-    # box): subspace iteration gains little per pass, so the residual test fails; "auto" then
-    # solves exactly, "randomized" warns
+    # box): the iterations gain little per pass or block, so the residual test fails; "auto"
+    # then solves exactly, "krylov" and "randomized" warn
     n, k = 2100, 200
     spectrum = 1.0 / (1.0 + torch.arange(n, dtype=torch.float64) / 50.0)
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
@@ -354,6 +374,16 @@ def test_a_slowly_decaying_spectrum_falls_back_to_the_exact_solver():
     torch.testing.assert_close((matrix @ vecs - vecs * vals).norm(dim=0).max().item(), 0.0)
     with pytest.warns(UserWarning, match=r"did not converge in \d of 4 passes"):
         top_eigenpairs(matrix, k, method="randomized")
+    with pytest.warns(
+        UserWarning, match=r"block Krylov solver did not converge at width \d+ of 600"
+    ):
+        top_eigenpairs(matrix, k, method="krylov")
+    with pytest.raises(ValueError, match="block_size"):
+        top_eigenpairs(matrix, k, method="krylov", block_size=0)
+    with pytest.raises(ValueError, match="max_width"):
+        top_eigenpairs(matrix, k, method="krylov", max_width=k - 1)
+    with pytest.raises(ValueError, match="method must be one of"):
+        top_eigenpairs(matrix, k, method="lanczos")
     with pytest.raises(ValueError, match="power_iterations"):
         top_eigenpairs(matrix, k, method="randomized", power_iterations=-1)
     with pytest.raises(ValueError, match="tol"):
@@ -502,7 +532,7 @@ def test_moving_to_a_device_moves_the_draws(device):
         ),
         (
             lambda: NystromFeatures(PENDULUM, 4, num_landmarks=16, eigensolver="lanczos"),
-            r"method must be 'auto', 'exact' or 'randomized'",
+            r"eigensolver must be one of \('auto', 'exact', 'krylov', 'randomized'\), got 'lanczos'",
         ),
         (lambda: RandomFourierFeatures("pendulum", 8), r"system must be a sdec_trl\.ControlSystem"),
     ],

@@ -27,6 +27,7 @@ from sdec_trl.checks import check_int, check_positive, check_positive_sequence, 
 Tensor = torch.Tensor
 
 __all__ = [
+    "EIGENSOLVERS",
     "check_alpha",
     "check_bandwidth",
     "check_coordinate_scale",
@@ -181,9 +182,68 @@ def sample_p_alpha(
     return torch.randn(n, d, generator=generator, dtype=dtype) * (bandwidth / alpha)
 
 
+#: the methods of :func:`top_eigenpairs`
+EIGENSOLVERS = ("auto", "exact", "krylov", "randomized")
+
+
 def _exact_eigenpairs(matrix: Tensor, k: int) -> tuple[Tensor, Tensor]:
     vals, vecs = torch.linalg.eigh(matrix)
     return vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+
+
+def _ritz_check(basis: Tensor, image: Tensor, k: int, floor: float):
+    """Rayleigh-Ritz on an orthonormal ``basis`` with ``image = A basis``: the top ``k`` Ritz
+    pairs and their largest residual ``|A u_i - lambda_i u_i|`` over ``max(lambda_k, floor
+    lambda_1)``."""
+    small = basis.transpose(-1, -2) @ image
+    vals, vecs = torch.linalg.eigh(0.5 * (small + small.transpose(-1, -2)))
+    vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+    ritz = basis @ vecs
+    scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
+    ratio = float((image @ vecs - ritz * vals).norm(dim=0).max() / scale)
+    return vals, ritz, ratio
+
+
+def _orthonormal_complement(block: Tensor, basis: Tensor) -> Tensor:
+    """An orthonormal basis of ``block``'s columns with ``basis``'s span projected out (the
+    projection and QR done twice, so columns that were numerically in the span, where the
+    Krylov space is exhausted, still come out orthogonal to it)."""
+    for _ in range(2):
+        block = block - basis @ (basis.transpose(-1, -2) @ block)
+        block = torch.linalg.qr(block).Q
+    return block
+
+
+def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator):
+    """Checked block Lanczos with full re-orthogonalisation, started from ``A Omega``
+    (``block_size <= max_width <= n``, ``k <= max_width``).
+
+    Returns ``(eigenvalues, eigenvectors, ratio, width)``: the top ``k`` Ritz pairs of the
+    Krylov space ``span(A Omega, A^2 Omega, ...)`` at the first width whose largest residual
+    ratio is within ``tol`` (or the last width tried, with ``ratio > tol``)."""
+    n = matrix.shape[-1]
+    sketch = torch.randn(
+        n, block_size, generator=generator, dtype=matrix.dtype, device=matrix.device
+    )
+    blocks = [torch.linalg.qr(matrix @ sketch).Q]
+    images: list[Tensor] = []
+    previous, ratio = math.inf, math.inf
+    vals = ritz = None
+    while True:
+        images.append(matrix @ blocks[-1])  # A Q_j: the check's and the next block's product
+        basis, image = torch.cat(blocks, dim=1), torch.cat(images, dim=1)
+        width = basis.shape[1]
+        step = min(block_size, max_width - width)
+        if width >= k + block_size // 2 or step <= 0:
+            vals, ritz, ratio = _ritz_check(basis, image, k, floor)
+            if ratio <= tol or step <= 0:
+                return vals, ritz, ratio, width
+            rate = ratio / previous
+            left = -(-(max_width - width) // block_size)
+            if rate >= 1.0 or ratio * rate**left > tol:
+                return vals, ritz, ratio, width  # the contraction per block cannot reach tol
+            previous = ratio
+        blocks.append(_orthonormal_complement(images[-1][:, :step], basis))
 
 
 def top_eigenpairs(
@@ -196,41 +256,58 @@ def top_eigenpairs(
     tol: float = 0.01,
     floor: float = 0.0,
     max_power_iterations: int = 4,
+    block_size: int | None = None,
+    max_width: int | None = None,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The ``k`` largest eigenpairs of a symmetric PSD matrix, in decreasing order.
 
     ``"exact"`` is ``torch.linalg.eigh`` (``O(n^3)``: about 1.5 s at ``n = 2048`` on two cores,
-    minutes at ``n = 8192``). ``"randomized"`` is a randomized subspace iteration (Halko,
-    Martinsson and Tropp 2011, Alg. 4.4 + 5.3): ``O(n^2 (k + p))`` per pass. With
-    ``power_iterations=None`` (the default) it stops as soon as the Ritz pairs are accurate
-    against the truncation they serve: after each pass the residuals ``|A u_i - lambda_i u_i|``
-    of the ``k`` Ritz pairs are computed (from the product the next pass needs anyway), and
-    the iteration ends when the largest is at most ``tol * lambda_k``. ``lambda_{k+1} <=
-    lambda_k`` is the spectral error of the rank-``k`` truncation itself, so the solver adds a
-    ``tol`` fraction of it, and every Ritz value lies within ``tol * lambda_k`` of an
-    eigenvalue; a caller that clamps the eigenvalues below ``floor * lambda_1`` gives
-    ``floor``, and ``lambda_k`` counts as at least that much. A Gaussian Gram matrix on a
-    low-dimensional box (fast spectral decay) converges in one or two passes; a slowly
-    decaying spectrum (a 7-D box) does not within ``max_power_iterations`` (the iteration also
-    stops early when the residuals' contraction per pass cannot reach the bound in the passes
-    left), and then ``"auto"`` falls back to the exact solver while ``"randomized"`` returns
-    what it has, with a warning. An integer ``power_iterations`` runs that many passes,
-    unchecked. ``"auto"`` picks ``"exact"`` for ``n <= 2048`` or when ``k + p`` exceeds
-    ``n / 2``, else the checked ``"randomized"``.
+    minutes at ``n = 8192``). The two iterative solvers stop as soon as the Ritz pairs are
+    accurate against the truncation they serve: the residuals ``|A u_i - lambda_i u_i|`` of
+    the ``k`` Ritz pairs are computed from products the iteration has anyway, and it ends when
+    the largest is at most ``tol * lambda_k``. ``lambda_{k+1} <= lambda_k`` is the spectral
+    error of the rank-``k`` truncation itself, so the solver adds a ``tol`` fraction of it, and
+    every Ritz value lies within ``tol * lambda_k`` of an eigenvalue; a caller that clamps the
+    eigenvalues below ``floor * lambda_1`` gives ``floor``, and ``lambda_k`` counts as at least
+    that much.
+
+    - ``"krylov"`` (what ``"auto"`` picks for large matrices): block Lanczos with full
+      re-orthogonalisation from a Gaussian block ``A Omega`` of ``block_size`` columns (a
+      randomized block Krylov method, Musco and Musco 2015): each step costs one product
+      ``[n, n] x [n, block_size]`` and widens the space by ``block_size`` columns, and the
+      Ritz pairs of the whole space ``span(A Omega, ..., A^q Omega)`` are checked from the
+      products already made once the width reaches ``k + block_size / 2``. At equal work it
+      converges much faster than subspace iteration, which keeps only the last power: on the
+      pendulum's 8,192-landmark box (``m = 512``) it passes the test at width 768, about two
+      products of ``[n, n] x [n, 768]`` where subspace iteration needs three and more
+      (benchmarks/RESULTS.md, issue 15 item 3).
+    - ``"randomized"``: randomized subspace iteration (Halko, Martinsson and Tropp 2011,
+      Alg. 4.4 + 5.3), ``O(n^2 (k + p))`` per pass, checked after each pass; with an integer
+      ``power_iterations`` it runs that many passes, unchecked.
+
+    Where the spectrum decays too slowly for the test (a 7-D box) the iteration stops (at
+    ``max_width`` columns, ``max_power_iterations`` passes, or as soon as the residuals'
+    observed contraction cannot reach the bound in what is left); then ``"auto"`` falls back to
+    the exact solver, while ``"krylov"`` and ``"randomized"`` return what they have, with a
+    warning. ``"auto"`` picks ``"exact"`` for ``n <= 2048`` or when ``k + p`` exceeds
+    ``n / 2``, else ``"krylov"``.
 
     Args:
         matrix: ``[n, n]`` symmetric positive semi-definite (float64 recommended).
         k: number of eigenpairs, ``1 <= k <= n``.
-        method: ``"auto"``, ``"exact"`` or ``"randomized"``.
-        oversample: extra columns of the randomized sketch (default ``max(32, k // 2)``).
+        method: ``"auto"``, ``"exact"``, ``"krylov"`` or ``"randomized"``.
+        oversample: extra columns of the subspace iteration's sketch, and what ``"auto"``
+            allows beyond ``k`` (default ``max(32, k // 2)``).
         power_iterations: fixed number of subspace-iteration passes, or ``None`` for the
             residual test (randomized only).
-        tol: the residual test's bound, relative to ``lambda_k`` (randomized only).
+        tol: the residual test's bound, relative to ``lambda_k`` (iterative solvers).
         floor: ``lambda_k`` counts as at least ``floor * lambda_1`` in the residual test
-            (randomized only); 0 by default.
+            (iterative solvers); 0 by default.
         max_power_iterations: passes the residual test may take (randomized only).
-        generator: the random generator of the sketch (randomized only).
+        block_size: columns added per Krylov step (default ``max(32, k // 4)``; krylov only).
+        max_width: the widest Krylov space tried (default ``min(n, 3 k)``; krylov only).
+        generator: the random generator of the sketch (iterative solvers).
 
     Returns:
         ``(eigenvalues [k], eigenvectors [n, k])``.
@@ -240,7 +317,7 @@ def top_eigenpairs(
         >>> from sdec_trl.transforms.kernels import gaussian_kernel, top_eigenpairs
         >>> x = torch.rand(3000, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
         >>> gram = gaussian_kernel(x, x, 1.0)
-        >>> vals, vecs = top_eigenpairs(gram, 20, method="randomized")
+        >>> vals, vecs = top_eigenpairs(gram, 20, method="krylov")
         >>> exact = torch.linalg.eigvalsh(gram).flip(0)[:20]
         >>> bool(((vals - exact).abs() <= 1e-6 * exact[0]).all())
         True
@@ -255,14 +332,34 @@ def top_eigenpairs(
     check_real("tol", tol, low=0.0, low_open=True)
     check_real("floor", floor, low=0.0, high=1.0, high_open=True)
     check_int("max_power_iterations", max_power_iterations, 0)
+    if block_size is not None:
+        check_int("block_size", block_size, 1)
+    if max_width is not None:
+        check_int("max_width", max_width, k)
+    if method not in EIGENSOLVERS:
+        raise ValueError(f"method must be one of {EIGENSOLVERS}, got {method!r}.")
     p = max(32, k // 2) if oversample is None else int(oversample)
     fallback = method == "auto"
     if method == "auto":
-        method = "exact" if (n <= 2048 or 2 * (k + p) > n) else "randomized"
+        method = "exact" if (n <= 2048 or 2 * (k + p) > n) else "krylov"
     if method == "exact":
         return _exact_eigenpairs(matrix, k)
-    if method != "randomized":
-        raise ValueError(f"method must be 'auto', 'exact' or 'randomized', got {method!r}.")
+    if method == "krylov":
+        widest = min(n, 3 * k if max_width is None else max_width)
+        block = min(widest, max(32, k // 4) if block_size is None else block_size)
+        vals, ritz, ratio, width = _block_krylov(matrix, k, block, widest, tol, floor, generator)
+        if ratio <= tol:
+            return vals, ritz
+        if fallback:
+            return _exact_eigenpairs(matrix, k)
+        warnings.warn(
+            f"top_eigenpairs: the block Krylov solver did not converge at width {width} of "
+            f"{widest} (largest Ritz residual {ratio:.3g} * lambda_k, tol {tol:g}): the "
+            "spectrum decays slowly; use method='exact' (or 'auto') or a larger max_width.",
+            UserWarning,
+            stacklevel=2,
+        )
+        return vals, ritz
     width = min(n, k + p)
     sketch = torch.randn(n, width, generator=generator, dtype=matrix.dtype, device=matrix.device)
     basis = torch.linalg.qr(matrix @ sketch).Q
@@ -271,15 +368,8 @@ def top_eigenpairs(
     for done in range(passes + 1):
         image = matrix @ basis  # A Q: the Rayleigh-Ritz step's and the next pass's product
         if power_iterations is None or done == passes:
-            small = basis.transpose(-1, -2) @ image
-            vals, vecs = torch.linalg.eigh(0.5 * (small + small.transpose(-1, -2)))
-            vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
-            if power_iterations is not None:
-                return vals, basis @ vecs
-            ritz = basis @ vecs
-            scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
-            ratio = float((image @ vecs - ritz * vals).norm(dim=0).max() / scale)
-            if ratio <= tol:
+            vals, ritz, ratio = _ritz_check(basis, image, k, floor)
+            if power_iterations is not None or ratio <= tol:
                 return vals, ritz
             rate = ratio / previous
             if rate >= 1.0 or ratio * rate ** (passes - done) > tol:
@@ -287,8 +377,6 @@ def top_eigenpairs(
             previous = ratio
         if done < passes:
             basis = torch.linalg.qr(image).Q
-    if fallback:
-        return _exact_eigenpairs(matrix, k)
     warnings.warn(
         f"top_eigenpairs: the randomized solver did not converge in {done} of {passes} passes "
         f"(largest Ritz residual {ratio:.3g} * lambda_k, tol {tol:g}): the spectrum decays "

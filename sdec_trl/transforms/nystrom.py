@@ -8,7 +8,13 @@ import torch
 
 from sdec_trl.checks import check_real
 from sdec_trl.systems import ControlSystem
-from sdec_trl.transforms.kernels import feature_scale, k_alpha, sample_p_alpha, top_eigenpairs
+from sdec_trl.transforms.kernels import (
+    EIGENSOLVERS,
+    feature_scale,
+    k_alpha,
+    sample_p_alpha,
+    top_eigenpairs,
+)
 from sdec_trl.transforms.spectral import SpectralFeatures
 
 __all__ = ["NystromFeatures"]
@@ -34,7 +40,8 @@ class NystromFeatures(SpectralFeatures):
     landmarks when ``m = n``).
 
     Numerics: the Gram matrix and its eigendecomposition are float64 (``eigensolver`` picks an
-    exact or a randomized solver whose Ritz residuals are checked against ``lambda_m``, see
+    exact or a randomized block Krylov solver whose Ritz residuals are checked against
+    ``lambda_m``, see
     :func:`~sdec_trl.transforms.kernels.top_eigenpairs`);
     eigenvalues below ``eigenvalue_floor * lambda_1`` are floored (with a warning: those
     features are numerically degenerate, the paper's Assumption 3); the scale
@@ -58,7 +65,8 @@ class NystromFeatures(SpectralFeatures):
         box (tuple of sequences, optional): ``(low, high)`` of the uniform box; defaults to
             the system's ``observation_low`` / ``observation_high``.
         seed (int, optional): seed of the landmark draws and of the randomized solver.
-        eigensolver (str, optional): ``"auto"``, ``"exact"`` or ``"randomized"``.
+        eigensolver (str, optional): ``"auto"``, ``"exact"``, ``"krylov"`` or ``"randomized"``
+            (:func:`~sdec_trl.transforms.kernels.top_eigenpairs`).
         eigenvalue_floor (float, optional): relative floor of the eigenvalues; defaults to
             ``1e-7`` for float32 features and ``1e-12`` for float64.
         dtype (torch.dtype, optional): dtype of the feature buffers. Defaults to float32.
@@ -100,6 +108,8 @@ class NystromFeatures(SpectralFeatures):
         out_keys=None,
         append_reward: bool = True,
     ) -> None:
+        if eigensolver not in EIGENSOLVERS:
+            raise ValueError(f"eigensolver must be one of {EIGENSOLVERS}, got {eigensolver!r}.")
         super().__init__(
             system,
             num_features,
