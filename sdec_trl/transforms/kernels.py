@@ -191,14 +191,16 @@ def _exact_eigenpairs(matrix: Tensor, k: int) -> tuple[Tensor, Tensor]:
     return vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
 
 
-def _ritz_check(basis: Tensor, image: Tensor, k: int, floor: float):
+def _ritz_check(basis: Tensor, image: Tensor, k: int, floor: float, residual: bool = True):
     """Rayleigh-Ritz on an orthonormal ``basis`` with ``image = A basis``: the top ``k`` Ritz
     pairs and their largest residual ``|A u_i - lambda_i u_i|`` over ``max(lambda_k, floor
-    lambda_1)``."""
+    lambda_1)`` (``None`` with ``residual=False``)."""
     small = basis.transpose(-1, -2) @ image
     vals, vecs = torch.linalg.eigh(0.5 * (small + small.transpose(-1, -2)))
     vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
     ritz = basis @ vecs
+    if not residual:
+        return vals, ritz, None
     scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
     ratio = float((image @ vecs - ritz * vals).norm(dim=0).max() / scale)
     return vals, ritz, ratio
@@ -227,15 +229,14 @@ def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator):
     )
     blocks = [torch.linalg.qr(matrix @ sketch).Q]
     images: list[Tensor] = []
-    previous, ratio = math.inf, math.inf
-    vals = ritz = None
+    previous = math.inf
     while True:
         images.append(matrix @ blocks[-1])  # A Q_j: the check's and the next block's product
-        basis, image = torch.cat(blocks, dim=1), torch.cat(images, dim=1)
+        basis = torch.cat(blocks, dim=1)
         width = basis.shape[1]
         step = min(block_size, max_width - width)
         if width >= k + block_size // 2 or step <= 0:
-            vals, ritz, ratio = _ritz_check(basis, image, k, floor)
+            vals, ritz, ratio = _ritz_check(basis, torch.cat(images, dim=1), k, floor)
             if ratio <= tol or step <= 0:
                 return vals, ritz, ratio, width
             rate = ratio / previous
@@ -368,7 +369,7 @@ def top_eigenpairs(
     for done in range(passes + 1):
         image = matrix @ basis  # A Q: the Rayleigh-Ritz step's and the next pass's product
         if power_iterations is None or done == passes:
-            vals, ritz, ratio = _ritz_check(basis, image, k, floor)
+            vals, ritz, ratio = _ritz_check(basis, image, k, floor, power_iterations is None)
             if power_iterations is not None or ratio <= tol:
                 return vals, ritz
             rate = ratio / previous
