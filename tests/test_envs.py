@@ -162,3 +162,63 @@ def test_standard_episode_steper_composes():
     env = TransformedEnv(make_env("pendulum", num_envs=2, seed=0), StepCounter(max_steps=10))
     roll = env.rollout(50)
     assert roll.shape == (2, 10)
+
+
+def test_exploring_starts_draw_the_box_share_of_resets_and_leave_running_envs():
+    """ExploringStarts: a reset draws from the box with the given probability (binomial
+    error), uniformly within it (each coordinate's mean and spread), with the observation
+    recomputed; a partial reset leaves the envs that are not reset as they are; only the
+    transform's env is affected (the base env's own starts are unchanged)."""
+    from sdec_trl.envs import ExploringStarts
+
+    n, p = 4000, 0.3
+    low, high = [-1.0, -0.5, math.pi - 0.2, -2.0], [1.0, 0.5, math.pi + 0.2, 2.0]
+    base = make_env("cartpole", num_envs=n, seed=0)
+    env = TransformedEnv(base, ExploringStarts(base.system, low, high, p, seed=1))
+    td = env.reset()
+    state = td["state"]
+    torch.testing.assert_close(td["observation"], base.system.observe(state))
+    # the system's own starts have theta in [0, pi] and |pos| <= 0.05: the box's are apart
+    boxed = state[:, 0].abs() > 0.05
+    assert abs(boxed.float().mean().item() - p * 0.95) < 4 * math.sqrt(p * (1 - p) / n)
+    in_box = (state >= torch.tensor(low)) & (state <= torch.tensor(high))
+    assert in_box[boxed].all()
+    drawn = state[boxed].double()
+    width = torch.tensor(high, dtype=torch.float64) - torch.tensor(low, dtype=torch.float64)
+    middle = (torch.tensor(high, dtype=torch.float64) + torch.tensor(low, dtype=torch.float64)) / 2
+    # the box's theta is partly in [0, pi]: check the uniform law on the other coordinates
+    k = drawn.shape[0]
+    se = width / math.sqrt(12 * k)
+    assert ((drawn.mean(0) - middle).abs()[[1, 3]] < 4 * se[[1, 3]]).all()
+    torch.testing.assert_close(
+        drawn.std(0)[[1, 3]], (width / math.sqrt(12))[[1, 3]], rtol=0.08, atol=0
+    )
+    # a partial reset: envs not reset keep their state
+    nxt = env.rand_step(td)["next"].clone()
+    mask = torch.zeros(n, 1, dtype=torch.bool)
+    mask[::2] = True
+    nxt["_reset"] = mask
+    out = env.reset(nxt.clone(), set_state=False)
+    torch.testing.assert_close(out["state"][1::2], nxt["state"][1::2])
+    assert not torch.equal(out["state"][::2], nxt["state"][::2])
+    # probability 1: every reset from the box
+    every = TransformedEnv(base, ExploringStarts(base.system, low, high, 1.0, seed=2))
+    s = every.reset()["state"]
+    assert ((s >= torch.tensor(low)) & (s <= torch.tensor(high))).all()
+
+
+def test_exploring_starts_errors():
+    from sdec_trl.envs import ExploringStarts
+
+    system = make_system("cartpole")
+    box = ([0.0] * 4, [1.0] * 4)
+    with pytest.raises(ValueError, match=r"probability must lie in \(0, 1\]"):
+        ExploringStarts(system, *box, 0.0)
+    with pytest.raises(ValueError, match="low must be 4 finite numbers"):
+        ExploringStarts(system, [0.0] * 3, [1.0] * 4, 0.5)
+    with pytest.raises(ValueError, match="high must be 4 finite numbers"):
+        ExploringStarts(system, [0.0] * 4, [1.0, 1.0, float("nan"), 1.0], 0.5)
+    with pytest.raises(ValueError, match="high must be >= low"):
+        ExploringStarts(system, [0.0] * 4, [1.0, -1.0, 1.0, 1.0], 0.5)
+    with pytest.raises(ValueError, match=r"system must be a sdec_trl\.ControlSystem"):
+        ExploringStarts("cartpole", *box, 0.5)

@@ -674,3 +674,39 @@ def test_the_averaged_actor_is_the_polyak_average_evaluated_deployed_and_resumed
     policy = load_run_policy(tmp_path / "full")[0]
     for key, value in policy.state_dict().items():
         torch.testing.assert_close(value, a[key], rtol=0, atol=0, msg=key)
+
+
+def test_exploring_starts_in_training_only_and_resumed_exactly(tmp_path):
+    """start_probability: the training episodes start in the box at that rate and from the
+    system's own starts otherwise, and a resumed run repeats the uninterrupted one (the
+    transform's generator is in the checkpoint); bad settings fail at construction."""
+    for bad, match in (
+        (dict(start_probability=0.5), "give both corners"),
+        (dict(start_low=(0.0, 0.0), start_high=(1.0, 1.0)), "give start_probability > 0"),
+        (
+            dict(start_probability=0.5, start_low=(0.0, 2.0), start_high=(1.0, 1.0)),
+            "low <= high everywhere",
+        ),
+        (dict(start_probability=1.5, start_low=(0.0,), start_high=(1.0,)), "start_probability"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            tiny(**bad)
+    box = dict(start_probability=0.5, start_low=(2.0, 3.0), start_high=(2.5, 3.5))
+    with pytest.raises(ValueError, match="low must be 2 finite numbers"):
+        SACTrainer(tiny(start_probability=0.5, start_low=(0.0,), start_high=(1.0,)), tmp_path / "x")
+    full = SACTrainer(tiny(**box), tmp_path / "full", progress=False)
+    full.train()
+    stored = full.replay_buffer.storage[: len(full.replay_buffer)]
+    first = stored.get("episode_step").squeeze(-1) == 0
+    start = stored.get("state")[first]
+    boxed = (start[:, 1] >= 3.0) & (start[:, 1] <= 3.5) & (start[:, 0] >= 2.0)
+    # the pendulum's own starts have |theta_dot| <= 1: about half the episodes start in the box
+    assert 0.2 < boxed.float().mean().item() < 0.8
+    assert (start[~boxed][:, 1].abs() <= 1.0).all()
+    SACTrainer(tiny(total_steps=400, **box), tmp_path / "half", progress=False).train()
+    resumed = SACTrainer(tiny(**box), tmp_path / "half", resume=True, progress=False)
+    resumed.train()
+    a, b = full.loss.state_dict(), resumed.loss.state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert [e["mean"] for e in full.evaluations] == [e["mean"] for e in resumed.evaluations]

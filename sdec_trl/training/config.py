@@ -362,6 +362,14 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             same starts (``eval/actor_return_mean``). Meant for policies that wander between
             checkpoints; the drone's random-feature recipe uses it (benchmarks/RESULTS.md,
             finding 30).
+        start_probability: the share of training episodes that start from a state drawn
+            uniformly from the box ``[start_low, start_high]`` (state coordinates) instead of
+            the system's initial distribution (:class:`~sdec_trl.envs.ExploringStarts`); 0, the
+            default, starts them all from the system's own states. Evaluations always do. Meant
+            for goals the behaviour policy never reaches on its own (the cart-pole's caught
+            pole), which the critic must see to learn that they are worth reaching.
+        start_low, start_high: the corners of that box (``state_dim`` numbers each, needed
+            with ``start_probability > 0``).
         alpha_init: initial temperature.
         target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
             ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic
@@ -421,6 +429,9 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     alpha_lr: float = 3e-4
     lr_decay: float = 1.0
     actor_average: float = 0.0
+    start_probability: float = 0.0
+    start_low: tuple[float, ...] | None = None
+    start_high: tuple[float, ...] | None = None
     alpha_init: float = 0.1
     target_entropy: float | None = None
     tau: float = 0.005
@@ -498,10 +509,35 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
         check_real("tau", self.tau, low=0.0, high=1.0, low_open=True)
         check_real("lr_decay", self.lr_decay, low=0.0, high=1.0, low_open=True)
         check_real("actor_average", self.actor_average, low=0.0, high=1.0, high_open=True)
+        self._check_start_box()
         if self.target_entropy is not None:
             check_real("target_entropy", self.target_entropy)
         check_int("warmup_steps", self.warmup_steps, 0)
         self._check_some_update_runs()
+
+    def _check_start_box(self) -> None:
+        check_real("start_probability", self.start_probability, low=0.0, high=1.0)
+        given = (self.start_low is not None, self.start_high is not None)
+        if self.start_probability > 0 and not all(given):
+            raise ValueError(
+                f"start_probability={self.start_probability} draws training starts from the box "
+                "[start_low, start_high]: give both corners (state_dim numbers each)."
+            )
+        if any(given) and not self.start_probability > 0:
+            raise ValueError(
+                "start_low / start_high are the box of start_probability's exploring starts: "
+                "give start_probability > 0 with them, or leave them out."
+            )
+        if all(given):
+            low, high = (tuple(float(x) for x in c) for c in (self.start_low, self.start_high))
+            if len(low) != len(high) or not all(
+                math.isfinite(lo) and math.isfinite(hi) and lo <= hi for lo, hi in zip(low, high)
+            ):
+                raise ValueError(
+                    "start_low and start_high must have the same length, be finite and have "
+                    f"low <= high everywhere, got {self.start_low!r} and {self.start_high!r}."
+                )
+            self.start_low, self.start_high = low, high
 
     def _check_cost_anneal(self) -> None:
         anneal = self.training_cost_anneal

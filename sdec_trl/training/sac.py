@@ -20,11 +20,11 @@ import torch
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.postprocs import MultiStep
-from torchrl.envs import RewardScaling, TransformedEnv
+from torchrl.envs import Compose, RewardScaling, TransformedEnv
 from torchrl.objectives import SoftUpdate
 
 from sdec_trl.baselines import lqr_value_prior, lqr_weights
-from sdec_trl.envs import ControlEnv
+from sdec_trl.envs import ControlEnv, ExploringStarts
 from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, TanhNormalPolicy, make_actor
 from sdec_trl.systems import make_system
@@ -142,8 +142,19 @@ class SACTrainer(RoundsTrainer):
         base = ControlEnv(system, num_envs=cfg.num_envs, device=device, seed=cfg.seed)
         self.base_env = base
         parts = make_sac_components(cfg, system, device=device)
-        scaling = parts["reward_transform"]
-        env = base if scaling is None else TransformedEnv(base, scaling)
+        transforms = []
+        # start_probability: a share of the training episodes starts in a box (exploring starts)
+        self.starts = None
+        if cfg.start_probability > 0:
+            self.starts = ExploringStarts(
+                system, cfg.start_low, cfg.start_high, cfg.start_probability, seed=cfg.seed + 3
+            )
+            transforms.append(self.starts)
+        if parts["reward_transform"] is not None:
+            transforms.append(parts["reward_transform"])
+        env = base
+        if transforms:
+            env = TransformedEnv(base, Compose(*transforms))
         self.env = env
         self.actor, self.critic, self.loss = parts["actor"], parts["critic"], parts["loss"]
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
@@ -350,6 +361,7 @@ class SACTrainer(RoundsTrainer):
             "target_updater": self.target_updater.state_dict(),
             "replay_buffer": replay_buffer_state(self.replay_buffer),
             **self.collection_state_dict(),
+            **({} if self.starts is None else {"starts_rng": self.starts.generator.get_state()}),
             **(
                 {}
                 if self.averaged_actor is None
@@ -363,6 +375,8 @@ class SACTrainer(RoundsTrainer):
         self.target_updater.load_state_dict(state["target_updater"])
         load_replay_buffer_state(self.replay_buffer, state["replay_buffer"])
         self.load_collection_state_dict(state)
+        if self.starts is not None:
+            self.starts.generator.set_state(state["starts_rng"])
         if self.averaged_actor is not None:
             self.averaged_actor.load_state_dict(state["averaged_actor"])
 
