@@ -710,3 +710,26 @@ def test_exploring_starts_in_training_only_and_resumed_exactly(tmp_path):
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
     assert [e["mean"] for e in full.evaluations] == [e["mean"] for e in resumed.evaluations]
+
+
+def test_goal_action_offset_measures_the_deterministic_action_at_the_goal(tmp_path):
+    """eval/goal_action_offset: |pi(x*) - u*| in half-widths of the action box, logged at
+    every evaluation; a policy whose mean is zero holds the pendulum's goal (u* = 0) and one
+    whose mean is atanh(0.5) pushes it half the box away; None without a target."""
+    trainer = SACTrainer(tiny(total_steps=400), tmp_path / "run", progress=False)
+    try:
+        trainer.train()
+        logged = read_scalar(trainer.run.path, "eval/goal_action_offset")
+        assert len(logged) == len(trainer.evaluations)
+        assert [v for _, v in logged] == [e["goal_action_offset"] for e in trainer.evaluations]
+        last = [m for m in trainer.actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.zero_()
+            assert trainer.goal_action_offset() == 0.0
+            last.bias[0] = math.atanh(0.5)
+            assert trainer.goal_action_offset() == pytest.approx(0.5, abs=1e-6)
+        trainer.train_system.target_state = None
+        assert trainer.goal_action_offset() is None
+    finally:
+        trainer.close()

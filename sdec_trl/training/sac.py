@@ -17,10 +17,17 @@ import time
 from typing import Any
 
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.postprocs import MultiStep
-from torchrl.envs import Compose, RewardScaling, TransformedEnv
+from torchrl.envs import (
+    Compose,
+    ExplorationType,
+    RewardScaling,
+    TransformedEnv,
+    set_exploration_type,
+)
 from torchrl.objectives import SoftUpdate
 
 from sdec_trl.baselines import lqr_value_prior, lqr_weights
@@ -213,6 +220,10 @@ class SACTrainer(RoundsTrainer):
         deployed), on the same starts: ``eval/actor_return_mean`` and the record's
         ``actor_mean``, so a run shows what the average bought."""
         result = super()._evaluate_and_log()
+        offset = self.goal_action_offset()
+        if offset is not None:
+            self.evaluations[-1]["goal_action_offset"] = offset
+            self.logger.log_scalar("eval/goal_action_offset", offset, step=self.frames)
         if self.averaged_actor is not None:
             t0 = time.perf_counter()
             with self._phase("evaluation"):
@@ -221,6 +232,34 @@ class SACTrainer(RoundsTrainer):
             self.evaluations[-1]["actor_mean"] = actor.mean
             self.logger.log_scalar("eval/actor_return_mean", actor.mean, step=self.frames)
         return result
+
+    @torch.no_grad()
+    def goal_action_offset(self, policy=None) -> float | None:
+        """How far the deterministic action at the system's goal is from the goal's action:
+        ``max_k |pi(x*)_k - u*_k| / h_k`` with ``h`` the action box's half-widths (0: the
+        policy holds the goal; 1: it pushes half the box away from it), or ``None`` for a
+        system without ``target_state``. A learned policy whose critic tilts at the goal
+        shows it here as a steady-state offset (issue 11, item 4); logged at every evaluation
+        as ``eval/goal_action_offset``.
+
+        Args:
+            policy: the policy to probe; defaults to the deployed one (:meth:`policy`).
+        """
+        system = self.train_system
+        if system.target_state is None:
+            return None
+        policy = self.policy() if policy is None else policy
+        state = system.target_state.to(device=self.device, dtype=torch.float32).unsqueeze(0)
+        td = TensorDict(
+            {"state": state, "observation": system.observe(state)},
+            batch_size=[1],
+            device=self.device,
+        )
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = policy(td).get("action")[0].to(torch.float64)
+        low, high = (b.to(action) for b in (system.action_low, system.action_high))
+        target = system.target_action.to(action)
+        return float(((action - target).abs() / ((high - low) / 2)).max())
 
     def _average_actor(self, updates: int) -> None:
         """``actor_average``: moves the averaged actor toward the actor, as ``updates`` steps
