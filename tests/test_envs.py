@@ -167,8 +167,8 @@ def test_standard_episode_steper_composes():
 def test_exploring_starts_draw_the_box_share_of_resets_and_leave_running_envs():
     """ExploringStarts: a reset draws from the box with the given probability (binomial
     error), uniformly within it (each coordinate's mean and spread), with the observation
-    recomputed; a partial reset leaves the envs that are not reset as they are; only the
-    transform's env is affected (the base env's own starts are unchanged)."""
+    recomputed; a partial reset leaves the envs that are not reset as they are; the base env
+    alone keeps the system's own starts."""
     from sdec_trl.envs import ExploringStarts
 
     n, p = 4000, 0.3
@@ -201,6 +201,9 @@ def test_exploring_starts_draw_the_box_share_of_resets_and_leave_running_envs():
     out = env.reset(nxt.clone(), set_state=False)
     torch.testing.assert_close(out["state"][1::2], nxt["state"][1::2])
     assert not torch.equal(out["state"][::2], nxt["state"][::2])
+    # the base env without the transform: the cart-pole's own starts only
+    own = base.reset()["state"]
+    assert (own[:, 0].abs() <= 0.05).all() and ((own[:, 2] >= 0) & (own[:, 2] <= math.pi)).all()
     # probability 1: every reset from the box
     every = TransformedEnv(base, ExploringStarts(base.system, low, high, 1.0, seed=2))
     s = every.reset()["state"]

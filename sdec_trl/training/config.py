@@ -228,19 +228,7 @@ class FeatureConfig:
         if (self.landmark_low is None) != (self.landmark_high is None):
             raise ValueError("landmark_low and landmark_high must be given together.")
         if self.landmark_low is not None:
-            for name in ("landmark_low", "landmark_high"):
-                value = getattr(self, name)
-                if not isinstance(value, (tuple, list)):
-                    raise ValueError(f"{name} must be a sequence of numbers, got {value!r}.")
-                values = (check_real(f"{name}[{i}]", v) for i, v in enumerate(value))
-                setattr(self, name, tuple(values))
-            if len(self.landmark_low) != len(self.landmark_high) or not all(
-                lo < hi for lo, hi in zip(self.landmark_low, self.landmark_high)
-            ):
-                raise ValueError(
-                    "landmark_low and landmark_high must have the same length with low < high "
-                    f"everywhere, got {self.landmark_low!r} and {self.landmark_high!r}."
-                )
+            _check_box_corners(self, "landmark_low", "landmark_high", strict=True)
 
     @property
     def landmark_box(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
@@ -529,15 +517,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
                 "give start_probability > 0 with them, or leave them out."
             )
         if all(given):
-            low, high = (tuple(float(x) for x in c) for c in (self.start_low, self.start_high))
-            if len(low) != len(high) or not all(
-                math.isfinite(lo) and math.isfinite(hi) and lo <= hi for lo, hi in zip(low, high)
-            ):
-                raise ValueError(
-                    "start_low and start_high must have the same length, be finite and have "
-                    f"low <= high everywhere, got {self.start_low!r} and {self.start_high!r}."
-                )
-            self.start_low, self.start_high = low, high
+            _check_box_corners(self, "start_low", "start_high", strict=False)
 
     def _check_cost_anneal(self) -> None:
         anneal = self.training_cost_anneal
@@ -759,6 +739,24 @@ class DKUCConfig(CollectionRounds, TrainConfig):
                 f"num_envs * steps_per_round = {self.frames_per_round} frames): raise "
                 "total_steps or lower warmup_steps."
             )
+
+
+def _check_box_corners(config, low_name: str, high_name: str, *, strict: bool) -> None:
+    """Checks the box ``(config.<low_name>, config.<high_name>)`` (both given) and stores both
+    corners as tuples of floats: sequences of finite numbers of one length with ``low < high``
+    (``strict``) or ``low <= high`` in every coordinate."""
+    for name in (low_name, high_name):
+        value = getattr(config, name)
+        if not isinstance(value, (tuple, list)):
+            raise ValueError(f"{name} must be a sequence of numbers, got {value!r}.")
+        setattr(config, name, tuple(check_real(f"{name}[{i}]", v) for i, v in enumerate(value)))
+    low, high = getattr(config, low_name), getattr(config, high_name)
+    below = (lambda lo, hi: lo < hi) if strict else (lambda lo, hi: lo <= hi)
+    if len(low) != len(high) or not all(below(lo, hi) for lo, hi in zip(low, high)):
+        raise ValueError(
+            f"{low_name} and {high_name} must have the same length with low "
+            f"{'<' if strict else '<='} high everywhere, got {low!r} and {high!r}."
+        )
 
 
 def _layer_widths(name: str, widths, *, allow_empty: bool = False) -> tuple[int, ...]:
