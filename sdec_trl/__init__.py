@@ -9,7 +9,7 @@ Importing the package registers the ``sdec_trl/...`` gymnasium environments.
 from sdec_trl.envs import ControlEnv, ControlSystemGymEnv, make_env, register_gym_envs
 from sdec_trl.errors import NonFiniteError
 from sdec_trl.evaluation import EvaluationResult, evaluate_policy
-from sdec_trl.systems import SYSTEMS, ControlSystem, make_system
+from sdec_trl.systems import SYSTEMS, ControlSystem, Reflection, make_system
 
 __version__ = "0.2.0"
 
@@ -20,6 +20,7 @@ __all__ = [
     "ControlSystemGymEnv",
     "EvaluationResult",
     "NonFiniteError",
+    "Reflection",
     "__version__",
     "evaluate_policy",
     "make_env",

@@ -733,3 +733,33 @@ def test_goal_action_offset_measures_the_deterministic_action_at_the_goal(tmp_pa
         assert trainer.goal_action_offset() is None
     finally:
         trainer.close()
+
+
+def test_symmetry_gives_an_invariant_critic_an_equivariant_actor_and_reloads(tmp_path):
+    """symmetry: the trained critic's Q is invariant and the actor equivariant under the
+    pendulum's reflection (the goal's action exactly 0), the run reloads (the trainer's
+    evaluation to the digit), and bad settings fail at construction."""
+    from sdec_trl.training.registry import load_run_policy
+    from sdec_trl.transforms import SymmetrizedFeatures
+
+    with pytest.raises(ValueError, match="symmetry averages the spectral critic's features"):
+        tiny(symmetry=True, features="mlp")
+    trainer = SACTrainer(tiny(total_steps=400, symmetry=True), tmp_path / "run", progress=False)
+    try:
+        trainer.train()
+        critic = trainer.loss.qvalue_network.module
+        assert isinstance(critic.features, SymmetrizedFeatures)
+        mirror = trainer.train_system.reflection
+        s = torch.randn(64, 2)
+        a = 2 * torch.rand(64, 1) - 1
+        params = trainer.loss.qvalue_network_params["module"]
+        q = critic.values(s, a, params)
+        assert q.shape == (2, 64) and q.std() > 0
+        mirrored = critic.values(mirror.state_map(s), mirror.action_map(a), params)
+        torch.testing.assert_close(mirrored, q)
+        assert trainer.goal_action_offset() < 1e-6
+        policy, system, _, _ = load_run_policy(tmp_path / "run")
+        again = evaluate_policy(policy, system, num_episodes=4, seed=trainer.config.eval_seed)
+        assert again.mean == trainer.evaluations[-1]["mean"]
+    finally:
+        trainer.close()

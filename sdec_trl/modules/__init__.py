@@ -3,6 +3,7 @@ the deep Koopman model of the DKUC baseline."""
 
 from sdec_trl.modules.actor import (
     BoundedLogStd,
+    ReflectionEquivariant,
     TanhNormalPolicy,
     make_actor,
     tanh_normal_parts,
@@ -26,6 +27,7 @@ __all__ = [
     "LogLinearPolicy",
     "MLPCritic",
     "QuadraticValuePrior",
+    "ReflectionEquivariant",
     "SpectralCritic",
     "TanhNormalPolicy",
     "action_grid",

@@ -13,10 +13,11 @@ from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 
-from sdec_trl.systems import ControlSystem
+from sdec_trl.systems import ControlSystem, Reflection
 
 __all__ = [
     "BoundedLogStd",
+    "ReflectionEquivariant",
     "TanhNormalPolicy",
     "make_actor",
     "tanh_normal_parts",
@@ -52,6 +53,44 @@ class BoundedLogStd(nn.Module):
         return loc, log_std.exp()
 
 
+class ReflectionEquivariant(nn.Module):
+    """A network ``h: obs -> [loc, raw]`` made equivariant under a system's reflection.
+
+    ``loc(o) = (h_loc(o) + G h_loc(D o)) / 2`` and ``raw(o) = (h_raw(o) + P h_raw(D o)) / 2``
+    (``D`` the reflection on the observation, ``G`` its signed permutation of the action, ``P``
+    the permutation alone), so the tanh-Gaussian policy on top is equivariant: ``pi(. | R s)``
+    is the image under ``G`` of ``pi(. | s)`` (:class:`~sdec_trl.systems.Reflection`; the box's
+    centre is fixed by ``G``). Where the reflection fixes the state (the goal), its
+    deterministic action is fixed by ``G`` too: for a one-dimensional action whose ``G`` is
+    ``-1``, exactly the box's centre, the goal's action of the built-ins. ``h`` is evaluated
+    twice per observation.
+
+    Args:
+        net (nn.Module): ``obs [*B, obs_dim] -> [*B, 2 action_dim]`` (loc, then raw log-scale).
+        reflection (Reflection): the system's reflection.
+    """
+
+    def __init__(self, net: nn.Module, reflection: Reflection) -> None:
+        super().__init__()
+        if not isinstance(reflection, Reflection):
+            raise ValueError(
+                f"reflection must be a sdec_trl.systems.Reflection, got {type(reflection).__name__}."
+            )
+        self.net = net
+        self.reflection = reflection
+        self.register_buffer(
+            "signs", torch.tensor(reflection.observation_signs, dtype=torch.float32)
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        out = self.net(obs)
+        mirrored = self.net(obs * self.signs.to(obs.dtype))
+        k = len(self.reflection.action_signs)
+        loc = (out[..., :k] + self.reflection.action_map(mirrored[..., :k])) / 2
+        raw = (out[..., k:] + self.reflection.permute(mirrored[..., k:])) / 2
+        return torch.cat([loc, raw], -1)
+
+
 def make_actor(
     system: ControlSystem,
     *,
@@ -61,6 +100,7 @@ def make_actor(
     observation_key="observation",
     action_key="action",
     device: torch.device | str | None = None,
+    equivariant: bool = False,
 ) -> ProbabilisticActor:
     """The SAC actor: ``obs -> MLP -> (loc, scale) -> TanhNormal`` over the system's action box.
 
@@ -75,6 +115,9 @@ def make_actor(
         log_std_bounds (tuple, optional): bounds of the log standard deviation.
         observation_key, action_key (NestedKey, optional): input and output keys.
         device (optional): where the parameters live.
+        equivariant (bool, optional): make the policy equivariant under the system's
+            reflection (:class:`ReflectionEquivariant` around the MLP; the SAC option
+            ``symmetry``). Defaults to False.
 
     Examples:
         >>> import torch
@@ -90,16 +133,23 @@ def make_actor(
         raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}.")
     if not hidden or any(int(h) < 1 for h in hidden):
         raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden!r}.")
-    net = nn.Sequential(
-        MLP(
-            in_features=system.obs_dim,
-            out_features=2 * system.action_dim,
-            num_cells=list(hidden),
-            activation_class=_ACTIVATIONS[activation],
-            device=device,
-        ),
-        BoundedLogStd(*log_std_bounds),
+    if equivariant and system.reflection is None:
+        raise ValueError(
+            f"equivariant=True needs a system with a reflection; {system.name!r} has none "
+            "(ControlSystem(reflection=...))."
+        )
+    mlp = MLP(
+        in_features=system.obs_dim,
+        out_features=2 * system.action_dim,
+        num_cells=list(hidden),
+        activation_class=_ACTIVATIONS[activation],
+        device=device,
     )
+    if equivariant:
+        mlp = ReflectionEquivariant(mlp, system.reflection)
+        if device is not None:
+            mlp = mlp.to(device)
+    net = nn.Sequential(mlp, BoundedLogStd(*log_std_bounds))
     module = TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale"])
     low = system.action_low.to(device=device, dtype=torch.float32)
     high = system.action_high.to(device=device, dtype=torch.float32)

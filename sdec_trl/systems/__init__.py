@@ -15,8 +15,9 @@ from sdec_trl.systems.cartpole import make_cartpole
 from sdec_trl.systems.pendubot import make_pendubot
 from sdec_trl.systems.pendulum import make_pendulum
 from sdec_trl.systems.quadrotor2d import make_quadrotor2d
+from sdec_trl.systems.reflection import Reflection
 
-__all__ = ["SYSTEMS", "ControlSystem", "is_system_spec", "make_system"]
+__all__ = ["SYSTEMS", "ControlSystem", "Reflection", "is_system_spec", "make_system"]
 
 #: The registry of built-in systems: name -> factory ``(sigma, **options) -> ControlSystem``.
 SYSTEMS = {

@@ -20,6 +20,7 @@ from torch._C._functorch import is_functorch_wrapped_tensor
 
 from sdec_trl.checks import check_int, check_positive, check_real
 from sdec_trl.systems._math import wrap_angle
+from sdec_trl.systems.reflection import Reflection
 
 __all__ = ["ControlSystem"]
 
@@ -115,6 +116,11 @@ class ControlSystem:
             angles (defined modulo ``2 pi``); :meth:`state_error` wraps their differences to
             ``[-pi, pi)``. ``None`` (the default) means no angle: the error is a plain difference.
         description (str, optional): a one-line human description.
+        reflection (Reflection, optional): a reflection symmetry of the problem
+            (``f(R s, G a) = R f(s, a)``, ``r(R s, G a) = r(s, a)``; see
+            :class:`~sdec_trl.systems.Reflection`), checked numerically when the system is
+            built. A learner may build it in (the SAC option ``symmetry``). ``None``: none
+            is known.
 
     Examples:
         >>> import torch
@@ -160,6 +166,7 @@ class ControlSystem:
         target_action: Sequence[float] | None = None,
         angle_coordinates: Sequence[int] | None = None,
         description: str = "",
+        reflection: Reflection | None = None,
     ) -> None:
         if not isinstance(name, str) or not name:
             raise ValueError(f"name must be a non-empty string, got {name!r}.")
@@ -237,6 +244,14 @@ class ControlSystem:
             and not (self.observation_low < self.observation_high).all()
         ):
             raise ValueError("observation_low must be below observation_high in every coordinate.")
+        if reflection is not None:
+            if not isinstance(reflection, Reflection):
+                raise ValueError(
+                    f"reflection must be a sdec_trl.systems.Reflection or None, got "
+                    f"{type(reflection).__name__}."
+                )
+            reflection.check(self)
+        self.reflection = reflection
 
     # ------------------------------------------------------------------ validation
     def _validate(self) -> int:

@@ -12,6 +12,7 @@ import math
 import torch
 
 from sdec_trl.systems.base import ControlSystem
+from sdec_trl.systems.reflection import Reflection
 
 GRAVITY = 10.0
 CART_MASS = 0.5
@@ -96,4 +97,9 @@ def make_cartpole(sigma: float = 0.0) -> ControlSystem:
         target_state=[0.0, 0.0, math.pi, 0.0],
         target_action=[0.0],
         angle_coordinates=[2],
+        # every position, angle and velocity negated (theta = pi, upright, is -pi mod 2 pi),
+        # the force negated
+        reflection=Reflection(
+            state_signs=[-1, -1, -1, -1], observation_signs=[-1, -1, 1, -1, -1], action_signs=[-1]
+        ),
     )

@@ -13,6 +13,7 @@ import torch
 
 from sdec_trl.systems._math import rk4, wrap_angle
 from sdec_trl.systems.base import ControlSystem
+from sdec_trl.systems.reflection import Reflection
 
 D1, D2, D3, D4, D5 = 0.089252, 0.027630, 0.023502, 0.011204, 0.002938
 GRAVITY = 9.8
@@ -134,4 +135,12 @@ def make_pendubot(
         target_state=[math.pi / 2, 0.0, 0.0, 0.0],
         target_action=[0.0],
         angle_coordinates=[0, 1],
+        # the mirror image about the vertical: theta1 -> pi - theta1, the rest and the torque
+        # negated
+        reflection=Reflection(
+            state_signs=[-1, -1, -1, -1],
+            state_offset=[math.pi, 0.0, 0.0, 0.0],
+            observation_signs=[-1, 1, 1, -1, -1, -1],
+            action_signs=[-1],
+        ),
     )

@@ -12,6 +12,7 @@ import torch
 
 from sdec_trl.systems._math import wrap_angle
 from sdec_trl.systems.base import ControlSystem
+from sdec_trl.systems.reflection import Reflection
 
 DT = 0.05
 MAX_SPEED = 8.0
@@ -69,4 +70,8 @@ def make_pendulum(sigma: float = 0.0) -> ControlSystem:
         target_state=[0.0, 0.0],
         target_action=[0.0],
         angle_coordinates=[0],
+        # theta -> -theta, theta_dot -> -theta_dot, u -> -u
+        reflection=Reflection(
+            state_signs=[-1, -1], observation_signs=[1, -1, -1], action_signs=[-1]
+        ),
     )

@@ -14,6 +14,7 @@ import torch
 
 from sdec_trl.systems._math import rk4, wrap_angle
 from sdec_trl.systems.base import ControlSystem
+from sdec_trl.systems.reflection import Reflection
 
 MASS = 0.027
 GRAVITY = 10.0
@@ -174,4 +175,12 @@ def make_quadrotor2d(
         target_state=list(HOVER_STATE),
         target_action=[HOVER_ACTION, HOVER_ACTION],
         angle_coordinates=[4],
+        # the mirror image about the vertical: px, px_dot, theta, theta_dot negated, the two
+        # rotors swapped
+        reflection=Reflection(
+            state_signs=[-1, -1, 1, 1, -1, -1],
+            observation_signs=[-1, -1, 1, 1, 1, -1, -1],
+            action_signs=[1, 1],
+            action_permutation=[1, 0],
+        ),
     )

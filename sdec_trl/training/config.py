@@ -358,6 +358,15 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             pole), which the critic must see to learn that they are worth reaching.
         start_low, start_high: the corners of that box (``state_dim`` numbers each, needed
             with ``start_probability > 0``).
+        symmetry: build the system's reflection symmetry
+            (:class:`~sdec_trl.systems.Reflection`, ``f(R s, G a) = R f(s, a)``, ``r(R s, G a)
+            = r(s, a)``; every built-in has one) into the learner: the critic on the averaged
+            features ``psi(z) + psi(D z)`` (:class:`~sdec_trl.transforms.SymmetrizedFeatures`,
+            so ``Q(R s, G a) = Q(s, a)`` exactly; ``V*`` is invariant, so nothing it needs is
+            lost) and an equivariant actor (:class:`~sdec_trl.modules.ReflectionEquivariant`,
+            whose action at a goal the reflection fixes is the goal's). Both evaluate their
+            network twice per input (an update about 1.4 times slower). Spectral critics only;
+            the pendubot's recipes use it (benchmarks/RESULTS.md, finding 36).
         alpha_init: initial temperature.
         target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
             ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic
@@ -420,6 +429,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     start_probability: float = 0.0
     start_low: tuple[float, ...] | None = None
     start_high: tuple[float, ...] | None = None
+    symmetry: bool = False
     alpha_init: float = 0.1
     target_entropy: float | None = None
     tau: float = 0.005
@@ -459,6 +469,11 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             raise ValueError(
                 "critic_ridge is a ridge on the spectral critic's linear heads; the MLP critic "
                 f"has none (features='mlp'), got critic_ridge={self.critic_ridge}."
+            )
+        if self.symmetry and self.features == "mlp":
+            raise ValueError(
+                "symmetry averages the spectral critic's features over the system's reflection; "
+                "the MLP critic (features='mlp') has none: use symmetry=False."
             )
         if self.critic_fit not in ("sgd", "lstsq"):
             raise ValueError(f"critic_fit must be 'sgd' or 'lstsq', got {self.critic_fit!r}.")

@@ -41,6 +41,7 @@ from sdec_trl.training.config import SACConfig
 from sdec_trl.training.fused_update import FusedUpdate
 from sdec_trl.training.registry import Algorithm, register_algorithm
 from sdec_trl.training.trainer import RoundsTrainer
+from sdec_trl.transforms import SymmetrizedFeatures
 
 __all__ = ["SACTrainer", "make_sac_components"]
 
@@ -52,8 +53,17 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
     coefficient ``c`` of ``Q = c r + gamma (...)`` and the training environment's
     ``RewardScaling`` transform (``"reward_transform"``, ``None`` when the scale is 1).
     """
+    if config.symmetry and system.reflection is None:
+        raise ValueError(
+            f"symmetry=True needs a system with a reflection; {system.name!r} has none "
+            "(ControlSystem(reflection=...), sdec_trl.systems.Reflection)."
+        )
     actor = make_actor(
-        system, hidden=config.actor_hidden, activation=config.actor_activation, device=device
+        system,
+        hidden=config.actor_hidden,
+        activation=config.actor_activation,
+        device=device,
+        equivariant=config.symmetry,
     )
     if config.features == "mlp":
         critic = MLPCritic(system.obs_dim, system.action_dim, hidden=config.critic_hidden)
@@ -61,6 +71,8 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
     else:
         heads = config.num_critics if config.independent_heads else 1
         features = make_features(config, system, num_features=config.num_features * heads)
+        if config.symmetry:
+            features = SymmetrizedFeatures(features)
         prior = None
         if config.value_prior:
             system.require_target("value_prior (the discounted LQR cost-to-go about the goal)")

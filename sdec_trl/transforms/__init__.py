@@ -3,5 +3,6 @@
 from sdec_trl.transforms.nystrom import NystromFeatures
 from sdec_trl.transforms.random_fourier import RandomFourierFeatures
 from sdec_trl.transforms.spectral import SpectralFeatures
+from sdec_trl.transforms.symmetrized import SymmetrizedFeatures
 
-__all__ = ["NystromFeatures", "RandomFourierFeatures", "SpectralFeatures"]
+__all__ = ["NystromFeatures", "RandomFourierFeatures", "SpectralFeatures", "SymmetrizedFeatures"]
