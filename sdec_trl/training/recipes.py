@@ -54,7 +54,10 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # random features: after 20,000 frames of the SGD critic, its heads solved by least
         # squares on the last 5,000 frames after every round (critic_fit="lstsq"): at 50k
         # steps, chosen on validation starts (--eval-seed 7, --validation-seed 8, seeds 3,
-        # 4, sigma 0) -6.96 / -7.74 against the SGD critic's -12.93 / -9.26 (finding 21)
+        # 4, sigma 0) -6.96 / -7.74 against the SGD critic's -12.93 / -9.26 (finding 21);
+        # and the reflection symmetry (symmetry: an invariant critic, an equivariant actor):
+        # the same seeds and starts, 50k, chosen -6.46 / -4.92 against -8.10 / -8.77 the
+        # same day, at about 1.4 times the wall-clock (finding 36)
         "pendubot": {
             "rff": {
                 "terminate": True,
@@ -63,6 +66,7 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
                 "value_cap": True,
                 "critic_fit": "lstsq",
                 "critic_fit_after": 20_000,
+                "symmetry": True,
             },
             # Nystrom: the same least-squares phase after 20k; on the protocol (3 seeds, 50k,
             # chosen on validation starts) -8.31 / -11.7 against SGD's -10.69 / -13.28 at 30k
