@@ -94,6 +94,7 @@ def pendulum_balance(sigma: float = 1.0, action_cost: float = 0.001) -> ControlS
         observation_low=[-1.0, -1.0, -pendulum.MAX_SPEED],
         observation_high=[1.0, 1.0, pendulum.MAX_SPEED], target_state=[0.0, 0.0],
         target_action=[0.0], reward_max=0.0, angle_coordinates=[0],
+        reflection=pendulum.REFLECTION,
     )  # fmt: skip
 
 

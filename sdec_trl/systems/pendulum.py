@@ -47,6 +47,10 @@ def sample_initial_state(batch_size, generator):
     return (2.0 * u - 1.0) * high
 
 
+#: the mirror image: theta -> -theta, theta_dot -> -theta_dot, u -> -u (docs/systems.md)
+REFLECTION = Reflection(state_signs=[-1, -1], observation_signs=[1, -1, -1], action_signs=[-1])
+
+
 def make_pendulum(sigma: float = 0.0) -> ControlSystem:
     """The pendulum swing-up with noise ``sigma * dt`` on ``theta_dot``."""
     return ControlSystem(
@@ -70,8 +74,5 @@ def make_pendulum(sigma: float = 0.0) -> ControlSystem:
         target_state=[0.0, 0.0],
         target_action=[0.0],
         angle_coordinates=[0],
-        # theta -> -theta, theta_dot -> -theta_dot, u -> -u
-        reflection=Reflection(
-            state_signs=[-1, -1], observation_signs=[1, -1, -1], action_signs=[-1]
-        ),
+        reflection=REFLECTION,
     )

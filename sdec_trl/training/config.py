@@ -365,8 +365,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             so ``Q(R s, G a) = Q(s, a)`` exactly; ``V*`` is invariant, so nothing it needs is
             lost) and an equivariant actor (:class:`~sdec_trl.modules.ReflectionEquivariant`,
             whose action at a goal the reflection fixes is the goal's). Both evaluate their
-            network twice per input (an update about 1.4 times slower). Spectral critics only;
-            the pendubot's recipes use it (benchmarks/RESULTS.md, finding 36).
+            network twice per input (an update about 1.2-1.4 times slower). Spectral critics only;
+            the pendubot's random-feature recipe uses it (benchmarks/RESULTS.md, finding 36).
         alpha_init: initial temperature.
         target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
             ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic
