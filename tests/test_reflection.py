@@ -106,6 +106,36 @@ def test_a_user_system_with_its_reflection_is_built_and_a_false_one_is_refused()
         _mass(reflection=[-1, -1])
 
 
+def test_a_float32_only_system_is_checked_in_float32():
+    # a user's dynamics with a float32 matrix cannot run in float64: the check falls back
+    matrix = torch.tensor([[1.0, 0.1], [-0.2, 0.97]])
+
+    def f(s, a):
+        return s @ matrix.T + torch.cat([torch.zeros_like(a), 0.1 * a], -1)
+
+    def build(reward):
+        return ControlSystem(
+            name="float32_mass",
+            state_dim=2,
+            action_dim=1,
+            dynamics=f,
+            reward=reward,
+            sample_initial_state=lambda b, g: torch.rand(b, 2, generator=g) - 0.5,
+            action_low=[-1.0],
+            action_high=[1.0],
+            noise_std=[0.0, 0.1],
+            horizon=20,
+            dt=0.1,
+            reflection=MIRROR,
+        )
+
+    with pytest.raises(RuntimeError):
+        f(torch.zeros(1, 2, dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64))
+    assert build(lambda s, a: -(s**2).sum(-1)).reflection is MIRROR
+    with pytest.raises(ValueError, match=r"r\(R s, G a\) = r\(s, a\) fails"):
+        build(lambda s, a: -((s[..., 0] - 1.0) ** 2))
+
+
 def test_a_reflection_that_does_not_map_the_action_box_onto_itself_is_refused():
     def shifted(**kw):
         system = _mass(**kw)

@@ -127,8 +127,9 @@ class Reflection:
     # ------------------------------------------------------------------ validation
     def check(self, system, samples: int = 256, seed: int = 0) -> None:
         """Raises ``ValueError`` (naming ``reflection``) unless this is a symmetry of
-        ``system``: checked in float64 on ``samples`` perturbed initial states and random
-        actions of the box."""
+        ``system``: checked on ``samples`` perturbed initial states and random actions of the
+        box, in float64 (in float32, with looser tolerances, where the system's functions do
+        not run in float64)."""
         sizes = {
             "state_signs": (len(self.state_signs), system.state_dim),
             "observation_signs": (len(self.observation_signs), system.obs_dim),
@@ -149,10 +150,17 @@ class Reflection:
                 f"reflection: G must map the action box [{low.tolist()}, {high.tolist()}] onto "
                 f"itself, but it maps its corners to {g_low.tolist()} and {g_high.tolist()}."
             )
+        try:  # float64 where the user's functions allow it, float32 (their probe dtype) else
+            self._check_identities(system, samples, seed, torch.float64, 1e-6, 1e-8)
+        except (RuntimeError, TypeError):
+            self._check_identities(system, samples, seed, torch.float32, 1e-4, 1e-5)
+
+    def _check_identities(self, system, samples, seed, dtype, rtol, atol) -> None:
         gen = torch.Generator().manual_seed(seed)
-        s = system.sample_initial_state(samples, gen).to(torch.float64)
-        s = s + 0.5 * torch.randn(s.shape, generator=gen, dtype=torch.float64)
-        a = low + (high - low) * torch.rand(samples, len(low), generator=gen, dtype=torch.float64)
+        low, high = system.action_low.to(dtype), system.action_high.to(dtype)
+        s = system.sample_initial_state(samples, gen).to(dtype)
+        s = s + 0.5 * torch.randn(s.shape, generator=gen, dtype=dtype)
+        a = low + (high - low) * torch.rand(samples, len(low), generator=gen, dtype=dtype)
         rs, ga = self.state_map(s), self.action_map(a)
         checks = (
             ("obs(R s) = D obs(s)", system.observe(rs), self.observation_map(system.observe(s))),
@@ -164,7 +172,7 @@ class Reflection:
             ("r(R s, G a) = r(s, a)", system.reward(rs, ga), system.reward(s, a)),
         )
         for what, left, right in checks:
-            if not torch.allclose(left, right, rtol=1e-6, atol=1e-8):
+            if not torch.allclose(left.to(dtype), right.to(dtype), rtol=rtol, atol=atol):
                 worst = float((left - right).abs().max())
                 raise ValueError(
                     f"reflection is not a symmetry of system {system.name!r}: {what} fails "
