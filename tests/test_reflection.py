@@ -24,10 +24,6 @@ VARIANTS = [
 ]
 
 
-def _linear_part(reflection, like):
-    return like.new_tensor(reflection.state_signs)
-
-
 @pytest.mark.parametrize(("name", "options"), VARIANTS)
 @pytest.mark.parametrize("sigma", [0.0, 1.0])
 def test_noisy_trajectories_of_mirrored_starts_actions_and_noise_stay_mirrored(
@@ -49,7 +45,7 @@ def test_noisy_trajectories_of_mirrored_starts_actions_and_noise_stay_mirrored(
         reward, mirrored_reward = system.reward(s, a), system.reward(r, mirror.action_map(a))
         torch.testing.assert_close(mirrored_reward, reward)
         s = system.dynamics(s, a) + eps
-        r = system.dynamics(r, mirror.action_map(a)) + _linear_part(mirror, eps) * eps
+        r = system.dynamics(r, mirror.action_map(a)) + eps * eps.new_tensor(mirror.state_signs)
         torch.testing.assert_close(system.observe(r), mirror.observation_map(system.observe(s)))
         assert torch.equal(system.is_failure(r), system.is_failure(s))
 
@@ -67,7 +63,9 @@ def test_the_goal_is_fixed_by_the_reflection(name):
     )
 
 
-def _mass(reward=None, reflection=None):
+def _mass(reward=None, reflection=None, dynamics=None, action_low=-1.0):
+    """A damped point mass ``[position, velocity]`` pushed by a force in ``[action_low, 1]``."""
+
     def f(s, a):
         return torch.stack([s[..., 0] + 0.1 * s[..., 1], s[..., 1] + 0.1 * a[..., 0]], -1)
 
@@ -75,10 +73,10 @@ def _mass(reward=None, reflection=None):
         name="mass",
         state_dim=2,
         action_dim=1,
-        dynamics=f,
+        dynamics=dynamics or f,
         reward=reward or (lambda s, a: -(s**2).sum(-1)),
         sample_initial_state=lambda b, g: torch.rand(b, 2, generator=g, device=g.device) - 0.5,
-        action_low=[-1.0],
+        action_low=[action_low],
         action_high=[1.0],
         noise_std=[0.0, 0.1],
         horizon=20,
@@ -114,20 +112,7 @@ def test_a_float32_only_system_is_checked_in_float32():
         return s @ matrix.T + torch.cat([torch.zeros_like(a), 0.1 * a], -1)
 
     def build(reward):
-        return ControlSystem(
-            name="float32_mass",
-            state_dim=2,
-            action_dim=1,
-            dynamics=f,
-            reward=reward,
-            sample_initial_state=lambda b, g: torch.rand(b, 2, generator=g) - 0.5,
-            action_low=[-1.0],
-            action_high=[1.0],
-            noise_std=[0.0, 0.1],
-            horizon=20,
-            dt=0.1,
-            reflection=MIRROR,
-        )
+        return _mass(reward=reward, reflection=MIRROR, dynamics=f)
 
     with pytest.raises(RuntimeError):
         f(torch.zeros(1, 2, dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64))
@@ -137,25 +122,8 @@ def test_a_float32_only_system_is_checked_in_float32():
 
 
 def test_a_reflection_that_does_not_map_the_action_box_onto_itself_is_refused():
-    def shifted(**kw):
-        system = _mass(**kw)
-        return ControlSystem(
-            name="shifted",
-            state_dim=2,
-            action_dim=1,
-            dynamics=system._dynamics,
-            reward=system._reward,
-            sample_initial_state=system._sample_initial_state,
-            action_low=[0.0],
-            action_high=[1.0],
-            noise_std=[0.0, 0.1],
-            horizon=20,
-            dt=0.1,
-            reflection=MIRROR,
-        )
-
     with pytest.raises(ValueError, match=r"G must map the action box \[\[0.0\], \[1.0\]\] onto"):
-        shifted()
+        _mass(reflection=MIRROR, action_low=0.0)
 
 
 @pytest.mark.parametrize(

@@ -740,10 +740,15 @@ def test_symmetry_gives_an_invariant_critic_an_equivariant_actor_and_reloads(tmp
     pendulum's reflection (the goal's action exactly 0), the run reloads (the trainer's
     evaluation to the digit), and bad settings fail at construction."""
     from sdec_trl.training.registry import load_run_policy
+    from sdec_trl.training.sac import make_sac_components
     from sdec_trl.transforms import SymmetrizedFeatures
 
     with pytest.raises(ValueError, match="symmetry averages the spectral critic's features"):
         tiny(symmetry=True, features="mlp")
+    unmirrored = make_system("pendulum")
+    unmirrored.reflection = None
+    with pytest.raises(ValueError, match="symmetry=True needs a system with a reflection; 'pend"):
+        make_sac_components(tiny(symmetry=True), unmirrored)
     trainer = SACTrainer(tiny(total_steps=400, symmetry=True), tmp_path / "run", progress=False)
     try:
         trainer.train()

@@ -133,11 +133,8 @@ def make_actor(
         raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}.")
     if not hidden or any(int(h) < 1 for h in hidden):
         raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {hidden!r}.")
-    if equivariant and system.reflection is None:
-        raise ValueError(
-            f"equivariant=True needs a system with a reflection; {system.name!r} has none "
-            "(ControlSystem(reflection=...))."
-        )
+    if equivariant:
+        system.require_reflection("equivariant=True")
     mlp = MLP(
         in_features=system.obs_dim,
         out_features=2 * system.action_dim,

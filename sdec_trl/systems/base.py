@@ -432,6 +432,15 @@ class ControlSystem:
                 "target_state= and target_action=."
             )
 
+    def require_reflection(self, user: str) -> None:
+        """Raises ``ValueError`` naming ``user`` (what needs it) when the system has no
+        reflection symmetry (``reflection`` is None)."""
+        if self.reflection is None:
+            raise ValueError(
+                f"{user} needs a system with a reflection; {self.name!r} has none (build the "
+                "ControlSystem with reflection=sdec_trl.Reflection(...))."
+            )
+
     @property
     def has_termination(self) -> bool:
         """Whether the system ends episodes on failure."""

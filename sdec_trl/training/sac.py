@@ -53,11 +53,8 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
     coefficient ``c`` of ``Q = c r + gamma (...)`` and the training environment's
     ``RewardScaling`` transform (``"reward_transform"``, ``None`` when the scale is 1).
     """
-    if config.symmetry and system.reflection is None:
-        raise ValueError(
-            f"symmetry=True needs a system with a reflection; {system.name!r} has none "
-            "(ControlSystem(reflection=...), sdec_trl.systems.Reflection)."
-        )
+    if config.symmetry:  # before make_actor, so the error names the config's option
+        system.require_reflection("symmetry=True")
     actor = make_actor(
         system,
         hidden=config.actor_hidden,
