@@ -680,3 +680,141 @@ def test_centred_ridge_fit_shrinks_the_weights_and_leaves_the_bias_free():
         centred_ridge_fit(psi, z[:10], lam)
     with pytest.raises(ValueError, match="ridge"):
         centred_ridge_fit(psi, z, -1.0)
+
+
+def _lookahead_by_hand(loss, system, td, horizon, alpha, seed, reward_scale=1.0):
+    """The actor loss of ``actor_horizon = horizon`` restated step by step, with the draws of
+    ``SpectralSACLoss.forward`` in its order (the target's, then the actor's at ``s``, then per
+    model step the noise and the actor's)."""
+    critic = loss.qvalue_network.module
+    heads = loss.qvalue_network_params["module"]
+    actor = loss.actor_network
+
+    def pi(obs, eps):
+        loc, scale = actor.module[0].module(obs)
+        low, high = loss.action_low, loss.action_high
+        u = loc + scale * eps
+        half = (high - low) / 2
+        a = low + half * (torch.tanh(u) + 1)
+        logp = torch.distributions.Normal(loc, scale).log_prob(u) - torch.log(
+            half * (1 - torch.tanh(u) ** 2)
+        )
+        return a, logp.sum(-1)
+
+    def q_min(s, a):
+        return critic.values(s, a, heads).min(0)[0]
+
+    torch.manual_seed(seed)
+    torch.randn(td.shape[0], 1)  # the target's draw
+    s = td["state"]
+    a, logp = pi(td["observation"], torch.randn(td.shape[0], 1))
+    total, alive, discount = torch.zeros(td.shape[0]), torch.ones(td.shape[0]), 1.0
+    for _ in range(horizon - 1):
+        r = system.reward(s, a)
+        s_next = system.dynamics(s, a)
+        if bool((system.noise_std > 0).any()):  # no draw for a deterministic system
+            s_next = s_next + torch.randn_like(s) * system.noise_std.to(s.dtype)
+        r, failed = system.failure_step(r, s_next)
+        total = total + alive * discount * (alpha * logp - reward_scale * r)
+        alive = alive * (~failed).float()
+        s = torch.where(alive.bool().unsqueeze(-1), s_next, s)
+        discount *= critic.discount
+        a, logp = pi(system.observe(s), torch.randn(td.shape[0], 1))
+    total = total + alive * discount * (alpha * logp - q_min(s, a))
+    return total.mean()
+
+
+@pytest.mark.parametrize("horizon", [2, 4])
+def test_actor_horizon_is_the_soft_value_expanded_through_the_noisy_model(horizon):
+    # pendulum, sigma 1: L_pi = sum_t gamma^t (alpha log pi(a_t|s_t) - c r_t) + gamma^(H-1) (alpha
+    # log pi - min_j Q_j) along s_{t+1} = f(s_t, a_t) + eps_t, with a reward scale c
+    system = ENV.system
+
+    def make(h):
+        torch.manual_seed(2)
+        critic = TensorDictModule(
+            SpectralCritic(RandomFourierFeatures(system, 32, seed=0), reward_scale=2.0),
+            in_keys=["state", "action"],
+            out_keys=["state_action_value"],
+        )
+        loss = SpectralSACLoss(
+            make_actor(system, hidden=(32, 32)), critic, alpha_init=0.3, actor_horizon=h
+        )
+        loss.make_value_estimator(gamma=0.97)
+        SoftUpdate(loss, tau=0.01)
+        return loss
+
+    loss, one = make(horizon), make(1)
+    td = batch()
+    torch.manual_seed(11)
+    out = loss(td.clone())
+    expected = _lookahead_by_hand(loss, system, td, horizon, 0.3, 11, reward_scale=2.0)
+    torch.testing.assert_close(out["loss_actor"], expected.detach(), rtol=1e-5, atol=1e-5)
+    # the critic's and the temperature's losses are those of horizon 1 (same draws up to there)
+    torch.manual_seed(11)
+    ref = one(td.clone())
+    for key in ("loss_qvalue", "loss_alpha", "entropy"):
+        torch.testing.assert_close(out[key], ref[key], msg=key)
+    assert not torch.allclose(out["loss_actor"], ref["loss_actor"])
+
+
+def test_actor_horizon_stops_a_rollout_at_a_failure_with_its_failure_reward():
+    # the pendubot with termination: from link 1 lying flat every first step fails, so the loss
+    # is alpha log pi(a_0 | s_0) - r_fail (nothing after the failure counts); from upright none
+    # fails within the horizon and the expansion runs to its end
+    system = make_env("pendubot", num_envs=4, terminate=True, failure_reward=-50.0).system
+    critic = TensorDictModule(
+        SpectralCritic(RandomFourierFeatures(system, 32, seed=0)),
+        in_keys=["state", "action"],
+        out_keys=["state_action_value"],
+    )
+    torch.manual_seed(2)
+    loss = SpectralSACLoss(
+        make_actor(system, hidden=(32, 32)), critic, alpha_init=0.2, actor_horizon=3
+    )
+    loss.make_value_estimator(gamma=0.99)
+    SoftUpdate(loss, tau=0.01)
+    env = make_env("pendubot", num_envs=4, seed=0, terminate=True, failure_reward=-50.0)
+    td = env.rollout(2, break_when_any_done=False).reshape(-1)
+    for falling in (True, False):
+        data = td.clone()
+        if falling:  # theta1 = -0.05 moving down fast: out of [0, pi] after one step
+            data["state"] = torch.tensor([-0.05, 0.0, -3.0, 0.0]).expand(8, 4).clone()
+            data["observation"] = system.observe(data["state"])
+        torch.manual_seed(4)
+        out = loss(data.clone())
+        expected = _lookahead_by_hand(loss, system, data, 3, 0.2, 4)
+        torch.testing.assert_close(out["loss_actor"], expected.detach(), rtol=1e-5, atol=1e-5)
+        if falling:
+            torch.manual_seed(4)
+            torch.randn(8, 1)
+            loc, scale = loss.actor_network.module[0].module(data["observation"])
+            _, logp = tanh_normal_rsample(
+                loc, scale, loss.action_low, loss.action_high, torch.randn(8, 1)
+            )
+            torch.testing.assert_close(
+                out["loss_actor"], (0.2 * logp + 50.0).mean().detach(), rtol=1e-5, atol=1e-5
+            )
+
+
+def test_actor_horizon_gradient_reaches_the_actor_through_the_model():
+    loss = spectral_loss(actor_horizon=3)
+    out = loss(batch())
+    out["loss_actor"].backward()
+    grads = [p.grad for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
+    for p in loss.qvalue_network_params.values(True, True):
+        assert p.grad is None or float(p.grad.abs().sum()) == 0.0
+
+
+def test_actor_horizon_is_refused_below_one_and_for_the_mlp_critic():
+    with pytest.raises(ValueError, match="actor_horizon must be an integer >= 1"):
+        spectral_loss(actor_horizon=0)
+    critic = TensorDictModule(
+        MLPCritic(3, 1, hidden=(16,)),
+        in_keys=["observation", "action"],
+        out_keys=["state_action_value"],
+    )
+    with pytest.raises(ValueError, match="actor_horizon=2 rolls the actor through the known model"):
+        SpectralSACLoss(make_actor(ENV.system, hidden=(8,)), critic, actor_horizon=2)

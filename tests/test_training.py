@@ -768,3 +768,24 @@ def test_symmetry_gives_an_invariant_critic_an_equivariant_actor_and_reloads(tmp
         assert again.mean == trainer.evaluations[-1]["mean"]
     finally:
         trainer.close()
+
+
+def test_actor_horizon_reaches_the_loss_and_is_refused_for_the_mlp_critic(tmp_path):
+    """actor_horizon: the config's H is the loss's, a short run trains and resumes with it,
+    and H < 1 or the (model-free) MLP critic fail at construction."""
+    with pytest.raises(ValueError, match="actor_horizon must be an integer >= 1"):
+        tiny(actor_horizon=0)
+    with pytest.raises(ValueError, match="model-free baseline"):
+        tiny(actor_horizon=3, features="mlp")
+    trainer = SACTrainer(tiny(total_steps=400, actor_horizon=3), tmp_path / "run", progress=False)
+    try:
+        trainer.train()
+        assert trainer.loss.actor_horizon == 3
+        assert math.isfinite(trainer.evaluations[-1]["mean"])
+    finally:
+        trainer.close()
+    resumed = SACTrainer(tiny(actor_horizon=3), tmp_path / "run", resume=True, progress=False)
+    try:
+        assert resumed.loss.actor_horizon == 3
+    finally:
+        resumed.close()

@@ -25,7 +25,7 @@ def batch():
     return data
 
 
-def setup(critic="rff", alpha=0.0):
+def setup(critic="rff", alpha=0.0, actor_horizon=1):
     """A SpectralSACLoss on random features (alpha: their Bochner scale) or an MLP critic."""
     system = ENV.system
     if critic == "rff":
@@ -37,7 +37,9 @@ def setup(critic="rff", alpha=0.0):
         in_keys = ["observation", "action"]
     module = TensorDictModule(net, in_keys=in_keys, out_keys=["state_action_value"])
     torch.manual_seed(2)
-    loss = SpectralSACLoss(make_actor(system, hidden=(32, 32)), module, alpha_init=0.5)
+    loss = SpectralSACLoss(
+        make_actor(system, hidden=(32, 32)), module, alpha_init=0.5, actor_horizon=actor_horizon
+    )
     loss.make_value_estimator(gamma=0.97)
     return loss
 
@@ -74,8 +76,8 @@ def assert_same_state(a, b, rtol, atol):
         torch.testing.assert_close(sa[key], sb[key], rtol=rtol, atol=atol, msg=key)
 
 
-def run_pair(critic, steps, compile, rtol, atol, alpha=0.0):
-    ref = setup(critic, alpha)
+def run_pair(critic, steps, compile, rtol, atol, alpha=0.0, actor_horizon=1):
+    ref = setup(critic, alpha, actor_horizon)
     fused = copy.deepcopy(ref)
     ref_opt, ref_upd = parts(ref)
     opt, upd = parts(fused)
@@ -125,6 +127,14 @@ def test_compiled_step_equals_backward_adam_and_soft_update(alpha, backend, monk
     # inductor draws its own random numbers unless told to use eager's generator
     with torch._inductor.config.patch(fallback_random=True):
         _, _, _, _, step = run_pair("rff", 4, True, rtol=1e-4, atol=1e-5, alpha=alpha)
+    assert step.compiled
+
+
+def test_compiled_step_with_an_actor_horizon_is_one_graph_equal_to_the_eager_step(monkeypatch):
+    # actor_horizon = 3 on the noisy pendulum: the look-ahead loop (model, noise, actor) traces
+    # into the one graph (no fallback) and gives the reference step's numbers
+    compile_with(monkeypatch, "aot_eager")
+    _, _, _, _, step = run_pair("rff", 3, True, rtol=1e-4, atol=1e-5, actor_horizon=3)
     assert step.compiled
 
 

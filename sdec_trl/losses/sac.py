@@ -139,6 +139,11 @@ class SpectralSACLoss(SACLoss):
         value_max (float, optional): an upper bound on the (hard) value, e.g.
             ``reward_scale * reward_max / (1 - gamma)``; the target critic's
             ``min_j bar Q_j(s', a')`` is clipped at it. ``None`` (the default) clips nothing.
+        actor_horizon (int, optional): ``H >= 1``: the actor's loss runs the policy ``H - 1``
+            steps through the model of the spectral critic's system (its dynamics, noise,
+            reward and termination) before the critic (:meth:`_lookahead_actor_loss`); 1, the
+            default, is SAC's. Needs a :class:`~sdec_trl.modules.SpectralCritic`, whose
+            system's ``observe`` must give the actor's input.
         **kwargs: every other keyword of :class:`~torchrl.objectives.SACLoss`
             (``target_entropy``, ``fixed_alpha``, ``min_alpha``, ``max_alpha``, ...).
 
@@ -172,6 +177,7 @@ class SpectralSACLoss(SACLoss):
         alpha_init: float = 0.1,
         critic_ridge: float = 0.0,
         value_max: float | None = None,
+        actor_horizon: int = 1,
         **kwargs,
     ) -> None:
         critic = getattr(qvalue_network, "module", None)
@@ -198,6 +204,18 @@ class SpectralSACLoss(SACLoss):
                 f"{type(critic).__name__}."
             )
         self.value_max = None if value_max is None else check_real("value_max", value_max)
+        self.actor_horizon = check_int("actor_horizon", actor_horizon)
+        if self.actor_horizon > 1 and not hasattr(getattr(critic, "features", None), "system"):
+            raise ValueError(
+                f"actor_horizon={actor_horizon} rolls the actor through the known model of a "
+                f"SpectralCritic's system; {type(critic).__name__} has none: use actor_horizon=1."
+            )
+        # the model's noise for the look-ahead (None: a deterministic system), decided here so
+        # a compiled update does not branch on a tensor
+        noise_std = critic.features.system.noise_std if self.actor_horizon > 1 else None
+        self.__dict__["_model_noise_std"] = (
+            noise_std if noise_std is not None and bool((noise_std > 0).any()) else None
+        )
         net, low, high = tanh_normal_parts(actor_network)
         super().__init__(
             actor_network,
@@ -348,6 +366,68 @@ class SpectralSACLoss(SACLoss):
         q = critic.head_values(psi, scaled_reward, params)  # the fitted heads on the same features
         return {"fit_residual_rms": float((q - target).pow(2).mean(-1).sqrt().max())}
 
+    def _lookahead_actor_loss(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        log_prob: torch.Tensor,
+        alpha: torch.Tensor,
+    ) -> torch.Tensor:
+        r"""``actor_horizon = H > 1``: the actor's per-sample loss through ``H - 1`` steps of
+        the known model before the critic (the module docstring's ``L_pi`` for ``H = 1``).
+
+        With ``s_0 = s``, ``a_t ~ pi(. | obs(s_t))`` reparameterised (``a_0`` the draw of
+        ``H = 1``), ``s_{t+1} = f(s_t, a_t) + eps_t`` (``eps_t`` drawn from the system's noise)
+        and ``m_t`` one until a step ends in failure (the system's termination, whose step
+        earns its failure reward; a failed rollout stays at its last state), the loss is
+
+        .. math::
+
+            \textstyle\sum_{t=0}^{H-2} \gamma^t m_t \big(\alpha \log\pi(a_t | s_t)
+            - c\, r(s_t, a_t)\big) + \gamma^{H-1} m_{H-1} \big(\alpha \log\pi(a_{H-1} |
+            s_{H-1}) - \min_j Q_j(s_{H-1}, a_{H-1})\big),
+
+        the soft ``Q(s, a_0)`` of the policy expanded ``H - 1`` steps (a stochastic value
+        gradient in the sense of Heess et al. 2015; the SAC-SVG(H) of Amos et al. 2021),
+        differentiated through ``f`` and ``r`` to every action. The critic then sets only the
+        value ``H - 1`` steps ahead: near an unstable goal the first steps' rewards rank the
+        actions, not the critic's slope there (benchmarks/RESULTS.md, issue 11, finding 37).
+        """
+        critic = self.qvalue_network.module
+        system = critic.features.system
+        gamma = critic.discount
+        scale = critic.reward_scale
+        noise_std = self._model_noise_std
+        noisy = noise_std is not None
+        if noisy:
+            noise_std = noise_std.to(device=state.device, dtype=state.dtype)
+        params = self._cached_detached_qvalue_params.get("module")
+        total = torch.zeros_like(log_prob)
+        alive = torch.ones(log_prob.shape, dtype=torch.bool, device=log_prob.device)
+        discount = 1.0
+        for _ in range(self.actor_horizon - 1):
+            reward = system.reward(state, action)
+            next_state = system.dynamics(state, action)
+            if noisy:
+                next_state = next_state + torch.randn_like(next_state) * noise_std
+            reward, failed = system.failure_step(reward, next_state)
+            term = discount * (alpha * log_prob - scale * reward)
+            total = total + torch.where(alive, term, torch.zeros_like(term))
+            alive = alive & ~failed
+            # a failed rollout stays at its last state (its later terms count for nothing),
+            # so the model is never run far outside the region it describes
+            state = torch.where(alive.unsqueeze(-1), next_state, state)
+            discount *= gamma
+            loc, std = self._actor_net(system.observe(state))
+            noise = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device)
+            action, log_prob = tanh_normal_rsample(
+                loc, std, self.action_low, self.action_high, noise
+            )
+            action = action.to(state.dtype)
+        q = critic.values(state, action, params).min(0)[0]
+        term = discount * (alpha * log_prob - q)
+        return total + torch.where(alive, term, torch.zeros_like(term))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
         if tensordict.ndim != 1:
@@ -380,10 +460,13 @@ class SpectralSACLoss(SACLoss):
         loc, scale = self._actor_net(obs)
         noise = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device)
         new_action, log_prob_pi = tanh_normal_rsample(loc, scale, low, high, noise)
-        q_pi = critic.values(x, new_action, self._cached_detached_qvalue_params.get("module")).min(
-            0
-        )[0]
-        loss_actor = (alpha * log_prob_pi - q_pi).mean()
+        if self.actor_horizon > 1:
+            loss_actor = self._lookahead_actor_loss(x, new_action, log_prob_pi, alpha).mean()
+        else:
+            q_pi = critic.values(
+                x, new_action, self._cached_detached_qvalue_params.get("module")
+            ).min(0)[0]
+            loss_actor = (alpha * log_prob_pi - q_pi).mean()
         loss_alpha = self._alpha_loss(log_prob_pi.detach()).mean()
         return TensorDict(
             {

@@ -367,6 +367,15 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             whose action at a goal the reflection fixes is the goal's). Both evaluate their
             network twice per input (an update about 1.2-1.4 times slower). Spectral critics only;
             the pendubot's random-feature recipe uses it (benchmarks/RESULTS.md, finding 36).
+        actor_horizon: ``H``: the actor's loss runs the policy ``H - 1`` steps through the
+            system's known model (its dynamics, noise, reward and failures) before the critic,
+            ``sum_t gamma^t (alpha log pi - c r) + gamma^(H-1) (alpha log pi - Q)``, and
+            differentiates it through ``f`` to every action (a stochastic value gradient, the
+            SAC-SVG(H) of Amos et al. 2021; :class:`~sdec_trl.losses.SpectralSACLoss`); 1 is
+            SAC's ``alpha log pi - Q``. The critic and its targets are unchanged. Each update
+            costs about ``H`` actor and model passes more, and the compiled update's graph
+            grows with ``H``. Spectral critics only (benchmarks/RESULTS.md, issue 11, finding
+            37).
         alpha_init: initial temperature.
         target_entropy: the entropy the temperature's loss holds the policy at; ``None`` is
             ``-action_dim`` (the authors'). Lower makes the policy whose soft ``Q`` the critic
@@ -430,6 +439,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     start_low: tuple[float, ...] | None = None
     start_high: tuple[float, ...] | None = None
     symmetry: bool = False
+    actor_horizon: int = 1
     alpha_init: float = 0.1
     target_entropy: float | None = None
     tau: float = 0.005
@@ -474,6 +484,13 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             raise ValueError(
                 "symmetry averages the spectral critic's features over the system's reflection; "
                 "the MLP critic (features='mlp') has none: use symmetry=False."
+            )
+        check_int("actor_horizon", self.actor_horizon)
+        if self.actor_horizon > 1 and self.features == "mlp":
+            raise ValueError(
+                f"actor_horizon={self.actor_horizon} rolls the actor through the system's model "
+                "before the spectral critic; the MLP critic (features='mlp', the model-free "
+                "baseline) takes actor_horizon=1."
             )
         if self.critic_fit not in ("sgd", "lstsq"):
             raise ValueError(f"critic_fit must be 'sgd' or 'lstsq', got {self.critic_fit!r}.")

@@ -93,6 +93,7 @@ def make_sac_components(config: SACConfig, system, device=None) -> dict[str, Any
         loss_function="l2",
         critic_ridge=config.critic_ridge,
         value_max=_value_max(config, system),
+        actor_horizon=config.actor_horizon,
     )
     loss.make_value_estimator(gamma=system.gamma)
     if config.value_prior:
