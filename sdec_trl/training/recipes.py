@@ -115,7 +115,7 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # one-step actor drops it within 45-113 steps; on own starts (seed 3, --eval-seed 7)
         # -568 to -593 from 10k on against the one-step actor's best -686 in 30k; on the
         # protocol (3 seeds, 15k, chosen on validation starts) -704.7 against -799.4 (20k), at
-        # about 4 times the wall-clock per frame (finding 37)
+        # about 4 times the wall-clock per frame (finding 37); sigma 1 not measured with it yet
         "cartpole": {"rff": {"actor_horizon": 50}},
         "quadrotor2d": {
             "rff": dict(_DRONE_RFF, actor_average=0.0003),
