@@ -101,7 +101,7 @@ class ControlEnv(EnvBase):
         self.dtype = dtype
         self.check_finite = check_finite
         self._noise_std = system.noise_std.to(device=device, dtype=dtype)
-        self._noisy = bool((system.noise_std > 0).any())
+        self._noisy = system.is_noisy
         self._make_specs()
         if seed is None:
             seed = int(torch.randint(2**62, ()).item())

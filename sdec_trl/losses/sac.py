@@ -212,10 +212,8 @@ class SpectralSACLoss(SACLoss):
             )
         # the model's noise for the look-ahead (None: a deterministic system), decided here so
         # a compiled update does not branch on a tensor
-        noise_std = critic.features.system.noise_std if self.actor_horizon > 1 else None
-        self.__dict__["_model_noise_std"] = (
-            noise_std if noise_std is not None and bool((noise_std > 0).any()) else None
-        )
+        noisy = self.actor_horizon > 1 and critic.features.system.is_noisy
+        self.__dict__["_model_noise_std"] = critic.features.system.noise_std if noisy else None
         net, low, high = tanh_normal_parts(actor_network)
         super().__init__(
             actor_network,

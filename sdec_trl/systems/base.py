@@ -442,6 +442,11 @@ class ControlSystem:
             )
 
     @property
+    def is_noisy(self) -> bool:
+        """Whether any coordinate of the step noise has a positive standard deviation."""
+        return bool((self.noise_std > 0).any())
+
+    @property
     def has_termination(self) -> bool:
         """Whether the system ends episodes on failure."""
         return self._termination is not None

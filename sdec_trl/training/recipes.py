@@ -79,6 +79,14 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
                 "critic_fit_after": 20_000,
             },
         },
+        # random features: the actor's loss through 50 steps of the model before the critic
+        # (actor_horizon; one second, over which the pole's unstable mode grows 200-fold): an
+        # actor trained from near-upright starts then holds the pole as LQR does, where the
+        # one-step actor drops it within 45-113 steps; on own starts (seed 3, --eval-seed 7)
+        # -568 to -593 from 10k on against the one-step actor's best -686 in 30k; on the
+        # protocol (3 seeds, 15k, chosen on validation starts) -704.7 against -799.4 (20k), at
+        # about 4 times the wall-clock per frame (finding 37); sigma 1 not measured with it yet
+        "cartpole": {"rff": {"actor_horizon": 50}},
         # random features and Nystrom: a regularising cost in the training reward (300 times
         # the LQR's extra weights: velocities, attitude, rate, thrust about the hover) and the
         # "near" failure region priced at -300. The drone's reward has no curvature in the
@@ -109,14 +117,6 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # itself is unchanged): on validation starts (own seeds 3, 4, sigma 0 and 1, 40k) mean
         # best / last -1.96 / -3.36 against -2.09 / -4.05; sigma 0 -0.84 / -3.27 against -1.23
         # / -4.80, sigma 1 slightly worse, -3.08 / -3.46 against -2.96 / -3.31 (finding 30)
-        # random features: the actor's loss through 50 steps of the model before the critic
-        # (actor_horizon; one second, over which the pole's unstable mode grows 200-fold): an
-        # actor trained from near-upright starts then holds the pole as LQR does, where the
-        # one-step actor drops it within 45-113 steps; on own starts (seed 3, --eval-seed 7)
-        # -568 to -593 from 10k on against the one-step actor's best -686 in 30k; on the
-        # protocol (3 seeds, 15k, chosen on validation starts) -704.7 against -799.4 (20k), at
-        # about 4 times the wall-clock per frame (finding 37); sigma 1 not measured with it yet
-        "cartpole": {"rff": {"actor_horizon": 50}},
         "quadrotor2d": {
             "rff": dict(_DRONE_RFF, actor_average=0.0003),
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
