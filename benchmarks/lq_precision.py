@@ -15,7 +15,7 @@ action at the goal (a steady-state offset shows there). With ``--validation-seed
 deployed policy is its checkpoint of best return on those starts (the library's
 ``validation_seed``), reported on the protocol's.
 
-    python benchmarks/lq_precision.py [--task lq] [--steps 20000] [--seeds 0 1 2] [--features rff] [--validation-seed 8] [--set k=v ...]
+    python benchmarks/lq_precision.py [--task lq] [--steps 20000] [--seeds 0 1 2] [--features rff] [--validation-seed 8] [--set k=v ...] [--references lqr]
 """
 
 import argparse
@@ -142,12 +142,23 @@ def main() -> None:
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
     parser.add_argument("--validation-seed", type=int, default=None)
     parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
+    parser.add_argument(
+        "--references", nargs="+", default=None,
+        help="the model-based references to evaluate (default: all of the task's; lqr always, "
+        "it sets the ratios)",
+    )  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(1)
+    known = [name for name, _ in REFERENCES[args.task]]
+    unknown = sorted(set(args.references or ()) - set(known))
+    if unknown:
+        parser.error(f"--references {unknown} are not references of --task {args.task}: {known}")
     make_task = double_integrator if args.task == "lq" else pendulum_balance
     system = make_task((0.5 if args.task == "lq" else 1.0) if args.sigma is None else args.sigma)
     lqr = None
     for name, options in REFERENCES[args.task]:
+        if args.references is not None and name != "lqr" and name not in args.references:
+            continue
         t0 = time.time()
         policy = make_controller(name, system, **options)
         result = evaluate_policy(policy, system, seed=args.eval_seed)
