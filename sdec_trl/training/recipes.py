@@ -85,8 +85,9 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # one-step actor drops it within 45-113 steps; on own starts (seed 3, --eval-seed 7)
         # -568 to -593 from 10k on against the one-step actor's best -686 in 30k; on the
         # protocol (3 seeds, 15k, chosen on validation starts) -704.7 against -799.4 (20k) at
-        # sigma 0 and -710.3 against -787.1 at sigma 1, at about 4 times the wall-clock per
-        # frame (finding 37)
+        # sigma 0 and -710.3 against -787.1 at sigma 1 (finding 37); an update costs 20 times
+        # the one-step actor's and a fresh machine's first compiles for about 6 minutes
+        # (benchmarks/first_compile.py --horizons)
         "cartpole": {"rff": {"actor_horizon": 50}},
         # random features and Nystrom: a regularising cost in the training reward (300 times
         # the LQR's extra weights: velocities, attitude, rate, thrust about the hover) and the
