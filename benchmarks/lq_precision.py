@@ -153,11 +153,12 @@ def main() -> None:
     unknown = sorted(set(args.references or ()) - set(known))
     if unknown:
         parser.error(f"--references {unknown} are not references of --task {args.task}: {known}")
+    wanted = set(args.references or known) | {"lqr"}  # LQR sets the ratios
     make_task = double_integrator if args.task == "lq" else pendulum_balance
     system = make_task((0.5 if args.task == "lq" else 1.0) if args.sigma is None else args.sigma)
     lqr = None
     for name, options in REFERENCES[args.task]:
-        if args.references is not None and name != "lqr" and name not in args.references:
+        if name not in wanted:
             continue
         t0 = time.time()
         policy = make_controller(name, system, **options)
