@@ -15,7 +15,7 @@ action at the goal (a steady-state offset shows there). With ``--validation-seed
 deployed policy is its checkpoint of best return on those starts (the library's
 ``validation_seed``), reported on the protocol's.
 
-    python benchmarks/lq_precision.py [--task lq] [--steps 20000] [--seeds 0 1 2] [--features rff] [--validation-seed 8] [--set k=v ...] [--references lqr]
+    python benchmarks/lq_precision.py [--task lq] [--steps 20000] [--seeds 0 1 2] [--features rff] [--validation-seed 8] [--set k=v ...] [--references lqr] [--run-dir DIR [--resume]]
 """
 
 import argparse
@@ -147,7 +147,15 @@ def main() -> None:
         help="the model-based references to evaluate (default: all of the task's; lqr always, "
         "it sets the ratios)",
     )  # fmt: skip
+    parser.add_argument(
+        "--run-dir", default=None,
+        help="keep each seed's run in RUN_DIR/seed<S> (checkpoints, CSV logs) instead of a "
+        "temporary folder",
+    )  # fmt: skip
+    parser.add_argument("--resume", action="store_true", help="continue the runs kept in --run-dir")
     args = parser.parse_args()
+    if args.resume and args.run_dir is None:
+        parser.error("--resume needs --run-dir (the folder of the runs to continue)")
     torch.set_num_threads(1)
     known = [name for name, _ in REFERENCES[args.task]]
     unknown = sorted(set(args.references or ()) - set(known))
@@ -183,7 +191,8 @@ def main() -> None:
         )  # fmt: skip
         t0 = time.time()
         with tempfile.TemporaryDirectory() as tmp:
-            trainer = SACTrainer(config, tmp, system=system, progress=False)
+            run_dir = tmp if args.run_dir is None else f"{args.run_dir}/seed{seed}"
+            trainer = SACTrainer(config, run_dir, system=system, progress=False, resume=args.resume)
             summary = trainer.train()
             at_goal = action_at_goal(trainer.actor, system)
             settled = settled_state(trainer.actor, make_task, args.eval_seed)
