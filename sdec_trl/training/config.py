@@ -366,7 +366,8 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             lost) and an equivariant actor (:class:`~sdec_trl.modules.ReflectionEquivariant`,
             whose action at a goal the reflection fixes is the goal's). Both evaluate their
             network twice per input (an update about 1.2-1.4 times slower). Spectral critics only;
-            the pendubot's random-feature recipe uses it (benchmarks/RESULTS.md, finding 36).
+            the random-feature recipes of the pendubot and the drone use it (benchmarks/RESULTS.md,
+            findings 36 and 40).
         actor_horizon: ``H``: the actor's loss runs the policy ``H - 1`` steps through the
             system's known model (its dynamics, noise, reward and failures) before the critic,
             ``sum_t gamma^t (alpha log pi - c r) + gamma^(H-1) (alpha log pi - Q)``, and

@@ -118,9 +118,13 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # actor's iterates (actor_average, a time constant of about 3,300 updates; the training
         # itself is unchanged): on validation starts (own seeds 3, 4, sigma 0 and 1, 40k) mean
         # best / last -1.96 / -3.36 against -2.09 / -4.05; sigma 0 -0.84 / -3.27 against -1.23
-        # / -4.80, sigma 1 slightly worse, -3.08 / -3.46 against -2.96 / -3.31 (finding 30)
+        # / -4.80, sigma 1 slightly worse, -3.08 / -3.46 against -2.96 / -3.31 (finding 30).
+        # And the reflection symmetry (symmetry): on validation starts (own seeds 3, 4, 40k)
+        # the same deployed policies at sigma 0 (chosen -0.86 against -0.84), steadier curves
+        # and better last checkpoints (-1.46 against -3.27), at sigma 1 best / last -2.67 /
+        # -2.82 against -3.08 / -3.46 (finding 38; adopted on those runs, finding 40)
         "quadrotor2d": {
-            "rff": dict(_DRONE_RFF, actor_average=0.0003),
+            "rff": dict(_DRONE_RFF, actor_average=0.0003, symmetry=True),
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
             # "near" region instead of the observation box (1,400 times the volume), where 512
             # landmarks leave the hover nearly uncovered (training feature rms 0.005-0.010 against
