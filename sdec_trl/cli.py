@@ -211,8 +211,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- benchmark
 def _parse_value(text: str):
+    """A ``--set`` value: JSON (``true``, ``0.5``, ``[1, 2]``), Python's ``True`` / ``False`` /
+    ``None``, or else the string itself."""
     import json
 
+    python = {"True": True, "False": False, "None": None}
+    if text in python:
+        return python[text]
     try:
         value = json.loads(text)
     except json.JSONDecodeError:

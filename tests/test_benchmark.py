@@ -252,6 +252,21 @@ def test_bad_overrides_are_refused(tmp_path, capsys):
     assert "unknown method 'ppo'" in capsys.readouterr().err
 
 
+def test_override_values_take_json_and_python_spellings():
+    from sdec_trl.cli import _parse_overrides
+
+    got = _parse_overrides(
+        ["symmetry=True", "sdec-rff.value_prior=false", "validation_seed=None", "lr=3e-4",
+         "bandwidth_scales=[1, 2]", "failure_region=near"]
+    )  # fmt: skip
+    assert got == {
+        "*": {"symmetry": True, "validation_seed": None, "lr": 3e-4, "bandwidth_scales": (1, 2),
+              "failure_region": "near"},
+        "sdec-rff": {"value_prior": False},
+    }  # fmt: skip
+    assert got["*"]["symmetry"] is True  # a bool, not the truthy string "True"
+
+
 def test_trial_names_are_readable_and_distinct():
     a = Trial("pendulum", 1.0, "lqr")
     b = Trial("pendulum", 1.0, "lqr", settings=(("action_cost", 0.5),))

@@ -256,6 +256,11 @@ def test_config_validation():
         SACConfig(kernel_alpha=1.0)
     with pytest.raises(ValueError, match="terminate=True is the optional training termination"):
         SACConfig(system="pendulum", terminate=True)
+    # a flag spelled as text (the string "False" is truthy): refused, not silently on
+    with pytest.raises(ValueError, match=r"symmetry must be True or False, got 'False'"):
+        SACConfig(symmetry="False")
+    with pytest.raises(ValueError, match=r"compile must be True or False, got 1"):
+        SACConfig(compile=1)
 
 
 def test_reward_scaling_reaches_the_critic_and_not_the_evaluation(tmp_path):

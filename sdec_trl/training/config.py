@@ -105,6 +105,10 @@ class TrainConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):  # a flag given as "True"/"False" is truthy
+            value = getattr(self, field.name)
+            if field.type == "bool" and not isinstance(value, bool):
+                raise ValueError(f"{field.name} must be True or False, got {value!r}.")
         if not isinstance(self.system, str) or not self.system:
             raise ValueError(f"system must be a non-empty name, got {self.system!r}.")
         check_int("seed", self.seed, 0)
