@@ -122,7 +122,10 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # And the reflection symmetry (symmetry): on validation starts (own seeds 3, 4, 40k)
         # the same deployed policies at sigma 0 (chosen -0.86 against -0.84), steadier curves
         # and better last checkpoints (-1.46 against -3.27), at sigma 1 best / last -2.67 /
-        # -2.82 against -3.08 / -3.46 (finding 38; adopted on those runs, finding 40)
+        # -2.82 against -3.08 / -3.46 (finding 38; adopted on those runs); own seeds 5, 6
+        # (sigma 0) alike, chosen -0.71 against -0.71. On the protocol (3 seeds, 40k, chosen)
+        # -2.11 / -2.92 against -1.05 / -3.18: at sigma 0 one seed never learns the hover
+        # (-4.41) (finding 40)
         "quadrotor2d": {
             "rff": dict(_DRONE_RFF, actor_average=0.0003, symmetry=True),
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
