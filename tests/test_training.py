@@ -261,6 +261,12 @@ def test_config_validation():
         SACConfig(symmetry="False")
     with pytest.raises(ValueError, match=r"compile must be True or False, got 1"):
         SACConfig(compile=1)
+    # ... but a run folder whose config.json holds such a string (written by `--set flag=True`
+    # before the check) still loads, with the value the run used: the string's truthiness
+    from sdec_trl.training.config import config_from_dict
+
+    stored = dict(SACConfig().to_dict(), symmetry="True")
+    assert config_from_dict(stored).symmetry is True
 
 
 def test_reward_scaling_reaches_the_critic_and_not_the_evaluation(tmp_path):

@@ -858,6 +858,11 @@ def config_from_dict(data: dict[str, Any]) -> TrainConfig:
     unknown = sorted(set(data) - names)
     if unknown:
         raise ValueError(f"the stored {algo} config has unknown fields {unknown}.")
+    for field in dataclasses.fields(cls):
+        # `sdec-trl benchmark --set flag=True` stored the string "True" before bool fields were
+        # checked; the run used the string's truthiness, so that is what the stored value means
+        if field.type == "bool" and isinstance(data.get(field.name), str):
+            data[field.name] = bool(data[field.name])
     return cls(**data)
 
 
