@@ -210,23 +210,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- benchmark
-def _parse_value(text: str):
-    """A ``--set`` value: JSON (``true``, ``0.5``, ``[1, 2]``), Python's ``True`` / ``False`` /
-    ``None``, or else the string itself."""
-    import json
-
-    python = {"True": True, "False": False, "None": None}
-    if text in python:
-        return python[text]
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError:
-        return text
-    return tuple(value) if isinstance(value, list) else value
-
-
 def _parse_overrides(items: Sequence[str]) -> dict:
     from sdec_trl.benchmark import METHODS
+    from sdec_trl.training.config import parse_value
 
     out: dict = {}
     for item in items:
@@ -239,7 +225,7 @@ def _parse_overrides(items: Sequence[str]) -> dict:
             raise ValueError(
                 f"--set {item!r}: unknown method {method!r}; expected one of {list(METHODS)}."
             )
-        out.setdefault(method, {})[field] = _parse_value(value)
+        out.setdefault(method, {})[field] = parse_value(value)
     return out
 
 

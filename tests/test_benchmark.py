@@ -267,6 +267,17 @@ def test_override_values_take_json_and_python_spellings():
     assert got["*"]["symmetry"] is True  # a bool, not the truthy string "True"
 
 
+def test_parse_value_reads_literals_and_runs_no_code():
+    from sdec_trl.training.config import parse_value
+
+    assert parse_value("'lstsq'") == "lstsq" and parse_value("lstsq") == "lstsq"
+    assert parse_value("(1, 2)") == (1, 2) and parse_value("[0.5, 1]") == (0.5, 1)
+    assert parse_value("False") is False and parse_value("false") is False
+    assert parse_value("None") is None and parse_value("2048") == 2048
+    # the benchmark scripts read --set with eval() before: a call is now only text
+    assert parse_value("__import__('os').getcwd()") == "__import__('os').getcwd()"
+
+
 def test_trial_names_are_readable_and_distinct():
     a = Trial("pendulum", 1.0, "lqr")
     b = Trial("pendulum", 1.0, "lqr", settings=(("action_cost", 0.5),))

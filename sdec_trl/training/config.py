@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import inspect
 import json
@@ -32,6 +33,7 @@ __all__ = [
     "config_from_dict",
     "field_docs",
     "load_config",
+    "parse_value",
 ]
 
 #: Critic / feature kinds: the two spectral truncations and the MLP baseline.
@@ -105,10 +107,10 @@ class TrainConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):  # a flag given as "True"/"False" is truthy
-            value = getattr(self, field.name)
-            if field.type == "bool" and not isinstance(value, bool):
-                raise ValueError(f"{field.name} must be True or False, got {value!r}.")
+        for name in _bool_fields(type(self)):  # a flag given as "True"/"False" is truthy
+            value = getattr(self, name)
+            if not isinstance(value, bool):
+                raise ValueError(f"{name} must be True or False, got {value!r}.")
         if not isinstance(self.system, str) or not self.system:
             raise ValueError(f"system must be a non-empty name, got {self.system!r}.")
         check_int("seed", self.seed, 0)
@@ -810,6 +812,34 @@ def _layer_widths(name: str, widths, *, allow_empty: bool = False) -> tuple[int,
     return tuple(int(h) for h in widths)
 
 
+def _bool_fields(cls: type) -> tuple[str, ...]:
+    """The names of a config class's fields annotated ``bool`` (the annotations are strings
+    here: ``from __future__ import annotations``)."""
+    return tuple(f.name for f in dataclasses.fields(cls) if f.type == "bool")
+
+
+def parse_value(text: str) -> Any:
+    """A setting written on a command line (``--set KEY=VALUE``), read as the value it spells.
+
+    JSON first (``true``, ``0.5``, ``1e-3``, ``[1, 2]``, ``"near"``), then a Python literal
+    (``True`` / ``False`` / ``None``, ``'lstsq'``, ``(1, 2)``; read by :func:`ast.literal_eval`,
+    which runs no code), else the text itself (``near``). Lists become tuples, as the configs
+    store sequences.
+
+    Examples:
+        >>> parse_value("True"), parse_value("3e-4"), parse_value("[1, 2]"), parse_value("near")
+        (True, 0.0003, (1, 2), 'near')
+    """
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+            return text
+    return tuple(value) if isinstance(value, list) else value
+
+
 def field_docs(cls: type) -> dict[str, str]:
     """The documentation of each field of a config class, read from the ``Attributes:``
     sections of its docstring and its bases' (one line per field; ``a, b: text`` documents
@@ -858,11 +888,11 @@ def config_from_dict(data: dict[str, Any]) -> TrainConfig:
     unknown = sorted(set(data) - names)
     if unknown:
         raise ValueError(f"the stored {algo} config has unknown fields {unknown}.")
-    for field in dataclasses.fields(cls):
+    for name in _bool_fields(cls):
         # `sdec-trl benchmark --set flag=True` stored the string "True" before bool fields were
         # checked; the run used the string's truthiness, so that is what the stored value means
-        if field.type == "bool" and isinstance(data.get(field.name), str):
-            data[field.name] = bool(data[field.name])
+        if isinstance(data.get(name), str):
+            data[name] = bool(data[name])
     return cls(**data)
 
 
