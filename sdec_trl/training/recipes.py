@@ -126,8 +126,9 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # (sigma 0) alike, chosen -0.71 against -0.71. On the protocol (3 seeds, 40k, chosen)
         # -2.11 / -2.92 against -1.05 / -3.18: at sigma 0 one seed never learns the hover
         # (-4.41) (finding 40); own seeds 5, 6 at sigma 1 chosen -2.30 against -4.65 (finding
-        # 43). A tenth of the training cost (30) deployed better at sigma 0 on own seeds 3, 4
-        # (-0.45 against -0.86) and far worse at sigma 1 (-7.9 against -2.7; finding 44)
+        # 43). A tenth of the training cost (30): better at sigma 0 on own seeds 3, 4 (-0.45
+        # against -0.86), far worse on seeds 5, 6 (-12.3 against -0.71) and at sigma 1 (-7.9
+        # against -2.7; finding 44)
         "quadrotor2d": {
             "rff": dict(_DRONE_RFF, actor_average=0.0003, symmetry=True),
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
