@@ -23,6 +23,7 @@ from tensordict.nn import TensorDictModule
 
 from sdec_trl import evaluate_policy, make_system
 from sdec_trl.training import DKUCTrainer, read_scalar
+from sdec_trl.training.config import parse_assignments
 from sdec_trl.training.recipes import make_config
 
 #: the paper's Table I, "Deep Koopman + MPC (DKUC)" (shared/SYSTEMS.md; docs/results.md)
@@ -36,15 +37,6 @@ PAPER_DKUC = {
     ("cartpole", 0.0): "-486 +- 189",
     ("cartpole", 1.0): "-774 +- 309",
 }
-
-
-def _value(text):
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
 
 
 def _zero_action(system):
@@ -66,7 +58,7 @@ def main():
     parser.add_argument("--out", default="runs/dkuc_table")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
-    extra = {k: _value(v) for k, v in (item.split("=", 1) for item in args.set)}
+    extra = parse_assignments(args.set)
     torch.set_num_threads(1)
     out = Path(args.out)
     rows = []

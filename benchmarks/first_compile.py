@@ -30,6 +30,8 @@ import subprocess
 import sys
 import tempfile
 
+from sdec_trl.training.config import parse_assignment
+
 CHILD = r"""
 import json, os, sys, tempfile, time
 settings = json.loads(sys.argv[1])
@@ -98,8 +100,8 @@ def parse_variant(text: str) -> tuple[str, dict]:
     name, _, rest = text.partition(":")
     settings = {}
     for item in filter(None, rest.split(",")):
-        key, _, value = item.partition("=")
-        settings[key] = json.loads(value.lower() if value in ("True", "False") else value)
+        key, value = parse_assignment(item, flag="--variant", form="NAME:KEY=VALUE,...")
+        settings[key] = value
     return name, settings
 
 

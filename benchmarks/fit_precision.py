@@ -30,6 +30,7 @@ import torch
 
 from sdec_trl.baselines.lqr import linear_quadratic_model
 from sdec_trl.losses import centred_ridge_fit
+from sdec_trl.training.config import parse_assignments
 from sdec_trl.training.recipes import make_config
 from sdec_trl.training.sac import SACTrainer
 
@@ -73,7 +74,7 @@ def main() -> None:
         e = error(s)
         return -torch.einsum("...i,ij,...j->...", e, P, e)
 
-    extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    extra = parse_assignments(args.set)
     config = make_config(
         "sac", system=system.name, seed=0, total_steps=20_000, threads=1, **extra
     )  # fmt: skip

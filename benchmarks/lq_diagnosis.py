@@ -19,6 +19,7 @@ from lq_precision import double_integrator
 
 from sdec_trl.modules.actor import tanh_normal_parts
 from sdec_trl.training import SACTrainer
+from sdec_trl.training.config import parse_assignments
 from sdec_trl.training.recipes import make_config
 
 
@@ -62,7 +63,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     system = double_integrator(args.sigma)
-    extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    extra = parse_assignments(args.set)
     config = make_config(
         "sac", system=system.name, seed=args.seed, total_steps=args.steps,
         eval_every=args.steps // 8, threads=1, **extra,

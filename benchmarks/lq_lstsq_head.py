@@ -22,6 +22,7 @@ from lq_precision import double_integrator
 
 from sdec_trl.modules.actor import tanh_normal_parts, tanh_normal_rsample
 from sdec_trl.training import SACTrainer
+from sdec_trl.training.config import parse_assignments
 from sdec_trl.training.fused_update import FusedUpdate
 from sdec_trl.training.recipes import make_config
 from sdec_trl.training.sac import _TERMS, _trainable
@@ -102,7 +103,7 @@ def main() -> None:
     parser.add_argument("--sigma", type=float, default=0.5)
     parser.add_argument("--set", nargs="*", default=[], help="config overrides k=v")
     args = parser.parse_args()
-    extra = {k: eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    extra = parse_assignments(args.set)
     torch.set_num_threads(1)
     system = double_integrator(args.sigma)
     config = make_config(

@@ -32,7 +32,7 @@ from sdec_trl.evaluation import EVAL_SEED, evaluate_policy
 from sdec_trl.modules.actor import tanh_normal_parts
 from sdec_trl.systems import pendulum
 from sdec_trl.training import SACTrainer
-from sdec_trl.training.config import parse_value
+from sdec_trl.training.config import parse_assignments
 from sdec_trl.training.recipes import make_config
 
 DT = 0.1
@@ -183,7 +183,7 @@ def main() -> None:
             bound = float(system.action_high.max())
             line += f" (largest |u| on the evaluation starts: {float(peak):.3f}, the box {bound:g})"
         print(line, flush=True)
-    extra = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    extra = parse_assignments(args.set)
     for seed in args.seeds:
         config = make_config(
             "sac", system=system.name, features=args.features, seed=seed,

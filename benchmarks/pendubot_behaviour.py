@@ -14,7 +14,6 @@ those of ``--eval-seed``: the return, the mean cumulative reward at steps 25, 50
 from __future__ import annotations
 
 import argparse
-import ast
 import math
 
 import torch
@@ -24,6 +23,7 @@ from sdec_trl import make_system
 from sdec_trl.baselines import make_controller
 from sdec_trl.envs import ControlEnv
 from sdec_trl.evaluation import EVAL_SEED
+from sdec_trl.training.config import parse_assignments
 from sdec_trl.training.registry import load_run_policy
 
 
@@ -64,7 +64,7 @@ def main() -> None:
         describe(f"{run} ({frames} frames)", policy, sigma, args.eval_seed)
     if args.controller:
         sigma = 0.0 if args.sigma is None else args.sigma
-        options = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+        options = parse_assignments(args.set)
         policy = make_controller(args.controller, make_system("pendubot", sigma), **options)
         describe(f"{args.controller} {options}", policy, sigma, args.eval_seed)
 

@@ -16,7 +16,6 @@ would pay, to read a reference against.
 """
 
 import argparse
-import ast
 import time
 
 import torch
@@ -26,6 +25,7 @@ from sdec_trl.baselines import make_controller
 from sdec_trl.baselines.lqr import linear_quadratic_model, lqr_gain
 from sdec_trl.envs import ControlEnv
 from sdec_trl.evaluation import EVAL_SEED, evaluate_policy
+from sdec_trl.training.config import parse_assignments
 
 
 def finite_horizon_lq_cost(system, starts: torch.Tensor) -> torch.Tensor:
@@ -61,7 +61,7 @@ def main() -> None:
             horizon=args.horizon, samples=args.samples, iterations=args.iterations,
             elites=args.elites, noise_correlation=0.95, init_std=1.0,
         )  # fmt: skip
-    options.update({k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in args.set)})
+    options.update(parse_assignments(args.set))
     for name in args.systems:
         for sigma in args.sigmas:
             system = make_system(name, sigma)

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from sdec_trl.training import SACConfig, SACTrainer
-from sdec_trl.training.config import parse_value
+from sdec_trl.training.config import parse_assignments
 
 
 def run(kind: str, sigma: float, seed: int, args, root: Path) -> dict:
@@ -73,7 +73,7 @@ def main() -> None:
         help="override SACConfig fields, e.g. --set actor_lr=1e-4 num_features=1024",
     )
     args = parser.parse_args()
-    args.overrides = {k: parse_value(v) for k, v in (_split(item) for item in args.set)}
+    args.overrides = parse_assignments(args.set, fields=SACConfig.__dataclass_fields__)
     torch.set_num_threads(args.threads)
     print(
         f"# pendulum SDEC-SAC, {args.steps} env steps, eval every {args.eval_every}, seeds "
@@ -89,13 +89,6 @@ def main() -> None:
                 report(kind, sigma, runs, args.threshold)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
-
-
-def _split(item: str) -> tuple[str, str]:
-    key, sep, value = item.partition("=")
-    if not sep or key not in SACConfig.__dataclass_fields__:
-        raise SystemExit(f"--set expects FIELD=VALUE with a SACConfig field, got {item!r}")
-    return key, value
 
 
 def report(kind: str, sigma: float, runs: list[dict], threshold: float) -> None:

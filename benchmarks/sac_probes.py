@@ -53,7 +53,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from sdec_trl.envs import DiscountedResets
 from sdec_trl.evaluation import evaluate_policy
-from sdec_trl.training.config import parse_value
+from sdec_trl.training.config import parse_assignments
 from sdec_trl.training.recipes import make_config
 from sdec_trl.training.registry import load_run_policy
 from sdec_trl.training.sac import SACTrainer
@@ -196,7 +196,7 @@ def main() -> None:
         "lstsq-after": SACTrainer,
         "sgd": SACTrainer,
     }[args.probe]
-    extra.update({k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)})
+    extra.update(parse_assignments(args.set))
     system, names = None, {"system": args.system, "sigma": args.sigma, "eval_seed": args.eval_seed}
     if args.system in ("lq", "balance"):
         make_task = double_integrator if args.system == "lq" else pendulum_balance

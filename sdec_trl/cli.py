@@ -212,20 +212,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------- benchmark
 def _parse_overrides(items: Sequence[str]) -> dict:
     from sdec_trl.benchmark import METHODS
-    from sdec_trl.training.config import parse_value
+    from sdec_trl.training.config import parse_assignment
 
     out: dict = {}
     for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects [METHOD.]KEY=VALUE, got {item!r}.")
+        key, value = parse_assignment(item, form="[METHOD.]KEY=VALUE")
         method, dot, field = key.rpartition(".")
         method = method if dot else "*"
         if method != "*" and method not in METHODS:
             raise ValueError(
                 f"--set {item!r}: unknown method {method!r}; expected one of {list(METHODS)}."
             )
-        out.setdefault(method, {})[field] = parse_value(value)
+        out.setdefault(method, {})[field] = value
     return out
 
 

@@ -278,6 +278,21 @@ def test_parse_value_reads_literals_and_runs_no_code():
     assert parse_value("__import__('os').getcwd()") == "__import__('os').getcwd()"
 
 
+def test_parse_assignments_split_at_the_first_equals_and_name_the_flag():
+    from sdec_trl.training.config import parse_assignment, parse_assignments
+
+    assert parse_assignment("landmark_low=[0, 1]") == ("landmark_low", (0, 1))
+    assert parse_assignments(["a=1", "b=x=y", "c=True"]) == {"a": 1, "b": "x=y", "c": True}
+    for bad in ("noequals", "=3", " =3"):
+        with pytest.raises(ValueError, match=r"--variant expects NAME=V, got"):
+            parse_assignment(bad, flag="--variant", form="NAME=V")
+    with pytest.raises(ValueError, match=r"unknown key 'zz'; expected one of \['a', 'b'\]"):
+        parse_assignments(["a=1", "zz=2"], fields=("b", "a"))
+    # the benchmark scripts split with str.split before: a malformed item was an unpacking error
+    with pytest.raises(ValueError, match="--set expects KEY=VALUE, got 'num_features'"):
+        parse_assignments(["num_features"])
+
+
 def test_trial_names_are_readable_and_distinct():
     a = Trial("pendulum", 1.0, "lqr")
     b = Trial("pendulum", 1.0, "lqr", settings=(("action_cost", 0.5),))

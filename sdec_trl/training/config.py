@@ -8,6 +8,7 @@ import inspect
 import json
 import math
 import re
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -33,6 +34,8 @@ __all__ = [
     "config_from_dict",
     "field_docs",
     "load_config",
+    "parse_assignment",
+    "parse_assignments",
     "parse_value",
 ]
 
@@ -838,6 +841,44 @@ def parse_value(text: str) -> Any:
         except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
             return text
     return tuple(value) if isinstance(value, list) else value
+
+
+def parse_assignment(item: str, *, flag: str = "--set", form: str = "KEY=VALUE") -> tuple[str, Any]:
+    """One ``KEY=VALUE`` item of a command line's ``flag``: ``(KEY, parse_value(VALUE))``.
+
+    The value may itself contain ``=`` (the first one splits). An item without ``=`` or with
+    an empty key is a ValueError naming ``flag``, the expected ``form`` and the item.
+
+    Examples:
+        >>> parse_assignment("bandwidth_scales=[1, 2]")
+        ('bandwidth_scales', (1, 2))
+    """
+    key, sep, value = str(item).partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"{flag} expects {form}, got {item!r}.")
+    return key, parse_value(value)
+
+
+def parse_assignments(
+    items: Sequence[str], *, flag: str = "--set", fields: Iterable[str] | None = None
+) -> dict[str, Any]:
+    """``KEY=VALUE`` items of ``flag`` as a dict (each read by :func:`parse_assignment`).
+
+    With ``fields``, a key outside them is a ValueError that lists them.
+
+    Examples:
+        >>> parse_assignments(["critic_fit=lstsq", "symmetry=True"])
+        {'critic_fit': 'lstsq', 'symmetry': True}
+    """
+    allowed = None if fields is None else sorted(fields)
+    out: dict[str, Any] = {}
+    for item in items:
+        key, value = parse_assignment(item, flag=flag)
+        if allowed is not None and key not in allowed:
+            raise ValueError(f"{flag} {item!r}: unknown key {key!r}; expected one of {allowed}.")
+        out[key] = value
+    return out
 
 
 def field_docs(cls: type) -> dict[str, str]:
