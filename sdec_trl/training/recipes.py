@@ -57,7 +57,8 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # 4, sigma 0) -6.96 / -7.74 against the SGD critic's -12.93 / -9.26 (finding 21);
         # and the reflection symmetry (symmetry: an invariant critic, an equivariant actor):
         # the same seeds and starts, 50k, chosen -6.46 / -4.92 against -8.10 / -8.77 the
-        # same day, at about 1.4 times the wall-clock (finding 36)
+        # same day, at about 1.4 times the wall-clock (finding 36); on the protocol (3 seeds,
+        # 50k, chosen on validation starts) -6.63 / -9.94 against -8.56 / -11.94 (finding 46)
         "pendubot": {
             "rff": {
                 "terminate": True,
