@@ -13,8 +13,9 @@ stationary=True)``), ``V*(x)``. The critic of a config (``make_config("sac", sys
 a))) + b)``; its heads are set to the ridge fit of ``V*`` on ``[psi_bar(obs(x)), 1]`` over
 states ``x`` (``--data grid``: every ``--stride``-th point of the DP grid; ``closed-loop``: the
 states the DP policy visits from ``--starts`` random starts of generator seed ``--data-seed``,
-200 steps each; ``both``: the two together), and the policy is ``argmax_a Q(s, a)`` over ``--actions`` actions
-(``benchmarks/critic_greedy.py``'s). With sigma 0 the critic's ``gamma V(f(s, a))`` is exactly
+200 steps each; ``both``: the two together), and the policy is ``argmax_a Q(s, a)`` over
+``--actions`` actions (``benchmarks/critic_greedy.py``'s). The features of each data set are
+computed once per setting and shared by the ridges. With sigma 0 the critic's ``gamma V(f(s, a))`` is exactly
 the Bellman backup of ``V``, so a fit that holds ``V*`` gives a policy near the DP's own.
 
 Prints, per setting, the fit's RMS and its RMS on the closed-loop states (beside ``V*``'s
@@ -107,16 +108,15 @@ def main() -> None:
     probe = closed_loop_states(dp, system, args.starts, args.data_seed + 1)
     v_probe = dp_value(dp, probe)
     data = {}
-    if "grid" in args.data:
-        x = grid_states(dp).reshape(*dp.grid, 2)[:: args.stride, :: args.stride].reshape(-1, 2)
-        data["grid"] = (x, dp.values[0][:: args.stride, :: args.stride].reshape(-1))
+    if "grid" in args.data or "both" in args.data:
+        xg = grid_states(dp).reshape(*dp.grid, 2)[:: args.stride, :: args.stride].reshape(-1, 2)
+        data["grid"] = (xg, dp.values[0][:: args.stride, :: args.stride].reshape(-1))
     if "closed-loop" in args.data or "both" in args.data:
         x = closed_loop_states(dp, system, args.starts, args.data_seed)
         data["closed-loop"] = (x, dp_value(dp, x))
     if "both" in args.data:
-        g = grid_states(dp).reshape(*dp.grid, 2)[:: args.stride, :: args.stride].reshape(-1, 2)
-        x = torch.cat([g, data["closed-loop"][0]])
-        data["both"] = (x, dp_value(dp, x))
+        x = data["closed-loop"][0]
+        data["both"] = (torch.cat([xg, x]), torch.cat([dp_value(dp, xg), data["closed-loop"][1]]))
     data = {k: v for k, v in data.items() if k in args.data}
     print(f"# V* on held-out closed-loop states: std {float(v_probe.std()):.2f}")
     print(
@@ -133,11 +133,13 @@ def main() -> None:
         critic = parts["critic"].module
         params = parts["loss"].qvalue_network_params.get("module")
         heads = params.get(("head", "weight")).shape[0]
-        for (name, (x, v)), ridge in itertools.product(data.items(), args.ridges):
-            w, b = centred_ridge_fit(state_design(critic, x), v, ridge)
+        held_design = state_design(critic, probe)
+        designs = {name: state_design(critic, x) for name, (x, _) in data.items()}
+        for (name, (_, v)), ridge in itertools.product(data.items(), args.ridges):
+            w, b = centred_ridge_fit(designs[name], v, ridge)
             critic.set_head_weights(params, w.expand(heads, -1), b.expand(heads, -1))
-            fit = state_design(critic, x) @ w + b
-            held = state_design(critic, probe) @ w + b
+            fit = designs[name] @ w + b
+            held = held_design @ w + b
             greedy = critic_greedy_policy(critic, params, system, args.actions)
             ret = evaluate_policy(greedy, system, seed=args.eval_seed).mean
             print(
