@@ -368,6 +368,36 @@ def test_recipes_apply_before_the_flags(monkeypatch):
         recipes.make_config("sac", num_featurs=3)
 
 
+def test_a_recipe_entry_for_one_noise_level_applies_at_that_level_only(monkeypatch):
+    from sdec_trl.training import recipes
+
+    monkeypatch.setitem(
+        recipes.RECIPES["sac"],
+        "pendubot",
+        {
+            "*": {"num_features": 1024},
+            ("*", 1.0): {"batch_size": 512},
+            "rff": {"actor_horizon": 3},
+            ("rff", 0.0): {"actor_horizon": 5, "num_features": 256},
+        },
+    )
+    at = {s: recipes.make_config("sac", system="pendubot", sigma=s) for s in (0, 0.0, 1.0, 0.5)}
+    assert (at[0].actor_horizon, at[0].num_features, at[0].batch_size) == (5, 256, 256)
+    assert at[0.0] == at[0]  # an integer noise level finds the float key
+    assert (at[1.0].actor_horizon, at[1.0].num_features, at[1.0].batch_size) == (3, 1024, 512)
+    assert (at[0.5].actor_horizon, at[0.5].num_features, at[0.5].batch_size) == (3, 1024, 256)
+    nystrom = recipes.make_config("sac", system="pendubot", sigma=0.0, features="nystrom")
+    assert (nystrom.actor_horizon, nystrom.num_features) == (1, 1024)  # not the rff's level
+    flag = recipes.make_config("sac", system="pendubot", sigma=0.0, actor_horizon=1)
+    assert flag.actor_horizon == 1  # a flag still overrides
+    assert "sac pendubot rff at sigma=0: actor_horizon=5, num_features=256" in (
+        recipes.recipes_help()
+    )
+    # the drone's own: the look-ahead without noise only (findings 47 and 48)
+    assert recipes.make_config("sac", system="quadrotor2d", sigma=0.0).actor_horizon == 10
+    assert recipes.make_config("sac", system="quadrotor2d", sigma=1.0).actor_horizon == 1
+
+
 def test_the_drones_nystrom_recipe_draws_landmarks_that_cover_the_hover():
     # drawn from the observation box, 512 landmarks reproduce about 2 % of the kernel about
     # the hover (finding 28); the recipe's box about the "near" region reproduces most of it

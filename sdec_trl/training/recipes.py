@@ -8,8 +8,10 @@ A plain ``SACConfig(system=...)`` is the dataclass defaults alone, with no recip
 
 Each entry of :data:`RECIPES` maps ``algo -> system -> kind -> {field: value}``, where ``kind`` is
 a feature kind (``rff``, ``nystrom``, ``mlp``) or ``"*"`` for every kind (the kind's own entry
-wins over ``"*"``). Why each value is what it is, with the runs that measured it, is in
-benchmarks/RESULTS.md ("Why SDEC-SAC fails beyond the pendulum", finding 7).
+wins over ``"*"``), or a pair ``(kind, sigma)``: settings for that noise level only, over the
+kind's (a setting measured better at one noise level and not at the other). Why each value is
+what it is, with the runs that measured it, is in benchmarks/RESULTS.md ("Why SDEC-SAC fails
+beyond the pendulum", finding 7).
 """
 
 from __future__ import annotations
@@ -132,6 +134,13 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # against -2.7; finding 44)
         "quadrotor2d": {
             "rff": dict(_DRONE_RFF, actor_average=0.0003, symmetry=True),
+            # without noise, the actor's loss through ten model steps (actor_horizon; 0.08 s):
+            # on validation starts (own seeds 3-6, 40k) chosen -0.53, -0.71, -0.63, -0.52
+            # against -0.66, -1.07, -0.61, -0.80, last -0.79, -1.28, -1.20, -0.68 against -1.55,
+            # -1.37, -1.25, -1.88, at four to five times the wall-clock (2,060-2,540 s against
+            # 410-870 s). At sigma 1 neutral on own seeds 3, 4 (chosen -2.74 / -2.50 against
+            # -2.50 / -2.87), so not there (findings 47 and 48)
+            ("rff", 0.0): {"actor_horizon": 10},
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
             # "near" region instead of the observation box (1,400 times the volume), where 512
             # landmarks leave the hover nearly uncovered (training feature rms 0.005-0.010 against
@@ -168,12 +177,26 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
 }
 
 
-def recipe(algo: str, system: str, features: str | None = None) -> dict[str, Any]:
-    """The recipe settings of ``system`` for ``algo`` and the feature kind (``{}`` if none)."""
+def recipe(
+    algo: str, system: str, features: str | None = None, sigma: float | None = None
+) -> dict[str, Any]:
+    """The recipe settings of ``system`` for ``algo``, the feature kind and the noise level
+    (``{}`` if none): ``"*"``, then ``("*", sigma)``, the kind's, then ``(kind, sigma)``.
+
+    Examples:
+        >>> from sdec_trl.training.recipes import recipe
+        >>> recipe("sac", "quadrotor2d", "rff", sigma=0.0)["actor_horizon"]
+        10
+        >>> "actor_horizon" in recipe("sac", "quadrotor2d", "rff", sigma=1.0)
+        False
+    """
     table = RECIPES.get(algo, {}).get(system, {})
-    out = dict(table.get("*", {}))
-    if features is not None:
-        out.update(table.get(features, {}))
+    kinds = ["*"] if features is None else ["*", features]
+    out: dict[str, Any] = {}
+    for kind in kinds:
+        out.update(table.get(kind, {}))
+        if sigma is not None:
+            out.update(table.get((kind, float(sigma)), {}))
     return out
 
 
@@ -203,7 +226,8 @@ def make_config(algo: str = "sac", **settings) -> TrainConfig:
     features = settings.get(
         "features", fields["features"].default if "features" in fields else None
     )
-    merged = {**recipe(algo, system, features), **settings}
+    sigma = settings.get("sigma", fields["sigma"].default)
+    merged = {**recipe(algo, system, features, sigma), **settings}
     return cls(**merged)
 
 
@@ -214,5 +238,7 @@ def recipes_help() -> str:
         for system, kinds in systems.items():
             for kind, values in kinds.items():
                 shown = ", ".join(f"{k}={v}" for k, v in values.items()) or "(the defaults)"
+                if isinstance(kind, tuple):  # (kind, sigma): that noise level only
+                    kind = f"{kind[0]} at sigma={kind[1]:g}"
                 lines.append(f"  {algo} {system} {kind}: {shown}")
     return "\n".join(lines)
