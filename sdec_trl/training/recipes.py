@@ -139,7 +139,9 @@ RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
             # against -0.66, -1.07, -0.61, -0.80, last -0.79, -1.28, -1.20, -0.68 against -1.55,
             # -1.37, -1.25, -1.88, at four to five times the wall-clock (2,060-2,540 s against
             # 410-870 s). At sigma 1 neutral on own seeds 3, 4 (chosen -2.74 / -2.50 against
-            # -2.50 / -2.87), so not there (findings 47 and 48)
+            # -2.50 / -2.87), so not there (findings 47 and 48). On the protocol (3 seeds, 40k,
+            # chosen) -2.74 against -2.11 without it: the training seeds differ more than the
+            # two settings do (finding 49)
             ("rff", 0.0): {"actor_horizon": 10},
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
             # "near" region instead of the observation box (1,400 times the volume), where 512
