@@ -36,8 +36,8 @@ _DRONE_COSTED = {
 #: the drone's random-feature recipe (findings 25 and 26; why, at its entry below)
 _DRONE_RFF = dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0, lr_decay=0.1)
 
-#: ``algo -> system -> feature kind (or "*") -> settings``.
-RECIPES: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
+#: ``algo -> system -> feature kind (or "*", or a pair (kind, sigma)) -> settings``.
+RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
     "sac": {
         # the defaults were measured here (benchmarks/RESULTS.md, "SDEC-SAC on the pendulum");
         # random features: 2048 at bandwidth 0.5 resolve the choice of swing the 512 at
