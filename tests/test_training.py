@@ -393,9 +393,8 @@ def test_a_recipe_entry_for_one_noise_level_applies_at_that_level_only(monkeypat
     assert "sac pendubot rff at sigma=0: actor_horizon=5, num_features=256" in (
         recipes.recipes_help()
     )
-    # the drone's own: the look-ahead without noise only (findings 47 and 48)
-    assert recipes.make_config("sac", system="quadrotor2d", sigma=0.0).actor_horizon == 10
-    assert recipes.make_config("sac", system="quadrotor2d", sigma=1.0).actor_horizon == 1
+    # the drone's look-ahead at sigma 0 was such an entry and is not (findings 48-50)
+    assert recipes.make_config("sac", system="quadrotor2d", sigma=0.0).actor_horizon == 1
 
 
 def test_the_drones_nystrom_recipe_draws_landmarks_that_cover_the_hover():

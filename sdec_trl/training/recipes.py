@@ -134,15 +134,11 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
         # against -2.7; finding 44)
         "quadrotor2d": {
             "rff": dict(_DRONE_RFF, actor_average=0.0003, symmetry=True),
-            # without noise, the actor's loss through ten model steps (actor_horizon; 0.08 s):
-            # on validation starts (own seeds 3-6, 40k) chosen -0.53, -0.71, -0.63, -0.52
-            # against -0.66, -1.07, -0.61, -0.80, last -0.79, -1.28, -1.20, -0.68 against -1.55,
-            # -1.37, -1.25, -1.88, at four to five times the wall-clock (2,060-2,540 s against
-            # 410-870 s). At sigma 1 neutral on own seeds 3, 4 (chosen -2.74 / -2.50 against
-            # -2.50 / -2.87), so not there (findings 47 and 48). On the protocol (3 seeds, 40k,
-            # chosen) -2.74 against -2.11 without it: the training seeds differ more than the
-            # two settings do (finding 49)
-            ("rff", 0.0): {"actor_horizon": 10},
+            # Not the actor's loss through ten model steps (actor_horizon 10; 0.08 s), at two
+            # to five times the wall-clock: on validation starts at sigma 0 (own seeds 3-10,
+            # 40k) chosen mean -1.09 against -1.16 (better on seeds 3, 4, 6, 7, worse on 8-10),
+            # last -2.95 against -5.35 (one collapse without it, -29.9); on the protocol -2.74
+            # against -2.11 (finding 49); at sigma 1 neutral on own seeds 3, 4 (findings 48-50)
             # Nystrom: the random features' recipe with its landmarks drawn from a box about the
             # "near" region instead of the observation box (1,400 times the volume), where 512
             # landmarks leave the hover nearly uncovered (training feature rms 0.005-0.010 against
@@ -187,9 +183,9 @@ def recipe(
 
     Examples:
         >>> from sdec_trl.training.recipes import recipe
-        >>> recipe("sac", "quadrotor2d", "rff", sigma=0.0)["actor_horizon"]
-        10
-        >>> "actor_horizon" in recipe("sac", "quadrotor2d", "rff", sigma=1.0)
+        >>> recipe("sac", "cartpole", "rff", sigma=0.0)["actor_horizon"]
+        50
+        >>> "actor_horizon" in recipe("sac", "cartpole", "nystrom", sigma=0.0)
         False
     """
     table = RECIPES.get(algo, {}).get(system, {})
