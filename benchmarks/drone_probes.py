@@ -12,10 +12,14 @@ has not acted yet (finding 19's learning-rate probe is the library's ``--lr-deca
   from its ``(state, action)`` at the current ``c`` (failed steps keep the failure reward), so
   the buffer never mixes two costs;
 - ``--action-only W``: the training cost's action part ``W |a - a*|^2`` (the recipe's is 0.3),
-  its state part at the library LQR's own weights (``c = 1``) instead of 300 times them.
+  its state part at the library LQR's own weights (``c = 1``) instead of 300 times them;
+- ``--feature-seed F``: the random features of seed ``F`` (a run draws them from ``seed + 1``,
+  so ``F - 1``'s run's), the rest of the run (initialisation, collection, noise) from its own
+  seed: which of the two sticks a seed (finding 51).
 
     python benchmarks/drone_probes.py --anneal-to 30 --seeds 1 2
     python benchmarks/drone_probes.py --action-only 0.3 --seeds 1 2
+    python benchmarks/drone_probes.py --feature-seed 9 --sigma 0 --seeds 7 --steps 40000
 
 Prints, per seed, the evaluation returns (evaluation starts / validation starts) and the
 checkpoint the validation starts choose. One process per seed would be faster; this runs them
@@ -25,12 +29,14 @@ one after the other on one thread each (run two commands side by side on two cor
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import tempfile
 
 import torch
 
 import sdec_trl.systems.quadrotor2d as q
+import sdec_trl.training.sac as sac
 from sdec_trl.training.recipes import make_config
 from sdec_trl.training.sac import SACTrainer
 
@@ -52,11 +58,12 @@ def _reward(state, action, state_c: float, action_w: float):
 
 
 class ProbeTrainer(SACTrainer):
-    """The SAC trainer with the probe's change (cost annealing, cost split)."""
+    """The SAC trainer with the probe's change (cost annealing, cost split, feature draw)."""
 
     anneal_to: float | None = None
     anneal_start: float = 0.5
     action_only: float | None = None
+    feature_seed: int | None = None
 
     def build(self) -> None:
         if self.action_only is not None:
@@ -64,7 +71,18 @@ class ProbeTrainer(SACTrainer):
             self.train_system._reward = functools.partial(
                 _reward, state_c=1.0, action_w=self.action_only
             )
-        super().build()
+        if self.feature_seed is None:
+            super().build()
+        else:
+            # the features as a run of seed feature_seed - 1 draws them (make_features: seed + 1)
+            make_features = sac.make_features
+            sac.make_features = lambda config, *args, **kwargs: make_features(
+                dataclasses.replace(config, seed=self.feature_seed - 1), *args, **kwargs
+            )
+            try:
+                super().build()
+            finally:
+                sac.make_features = make_features
         if self.anneal_to is not None:
             sample = self.replay_buffer.sample
 
@@ -90,6 +108,7 @@ def main() -> None:
     change = parser.add_mutually_exclusive_group(required=True)
     change.add_argument("--anneal-to", type=float)
     change.add_argument("--action-only", type=float)
+    change.add_argument("--feature-seed", type=int)
     parser.add_argument("--anneal-start", type=float, default=0.5)
     parser.add_argument("--sigma", type=float, default=1.0)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
@@ -107,6 +126,7 @@ def main() -> None:
             "anneal_to": args.anneal_to,
             "anneal_start": args.anneal_start,
             "action_only": args.action_only,
+            "feature_seed": args.feature_seed,
         },
     )
     out = args.out or tempfile.mkdtemp(prefix="drone_probes_")
