@@ -142,6 +142,7 @@ def main() -> None:
             eval_seed=args.eval_seed,
             validation_seed=args.validation_seed,
             threads=1,
+            restarts=1,  # a probe studies one run (the recipe's restarts: finding 52)
         )
         run = trainer(config, f"{out}/seed{seed}", progress=False, overwrite=True)
         run.train()

@@ -44,7 +44,7 @@ from sdec_trl.training.recipes import make_config
 from sdec_trl.training.sac import SACTrainer
 
 cfg = make_config("sac", system=sys.argv[2], threads=1, compile=sys.argv[3] == "1",
-                  **json.loads(sys.argv[4]))
+                  restarts=1, **json.loads(sys.argv[4]))
 trainer = SACTrainer(cfg, tempfile.mkdtemp(), progress=False)
 for _ in range(8):
     trainer.replay_buffer.extend(next(trainer._batches).reshape(-1))

@@ -212,6 +212,7 @@ def main() -> None:
             eval_every=args.eval_every,
             validation_seed=args.validation_seed,
             threads=1,
+            restarts=1,  # a probe studies one run (the drone recipe's restarts: finding 52)
             **names,
             **{k: v for k, v in extra.items() if k != "features"},
         )

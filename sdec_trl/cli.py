@@ -112,7 +112,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         run_config = load_config(stored)
         if run_config.algo == args.algo:
             config = dataclasses.replace(run_config, **given)
-    trainer = algorithm.trainer_class(
+    from sdec_trl.training.registry import make_trainer
+
+    trainer = make_trainer(
         config, out, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
     )
     summary = trainer.train()
@@ -124,11 +126,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     )
     best = summary.get("best")
     if best is not None:
+        which = ""
+        if "restart" in best:
+            which = f" of restart {best['restart']} of {config.restarts} (seed {best['seed']})"
         print(
             f"best validation return {best['validation_mean']:.2f} (seed "
-            f"{config.validation_seed}) at {best['frames']} frames, whose evaluation return is "
-            f"{best['mean']:.2f} +- {best['std']:.2f}: {trainer.run.best_path} (sdec-trl eval "
-            f"{out} --best)"
+            f"{config.validation_seed}){which} at {best['frames']} frames, whose evaluation "
+            f"return is {best['mean']:.2f} +- {best['std']:.2f}: {trainer.run.best_path} "
+            f"(sdec-trl eval {out} --best)"
         )
     return 0
 

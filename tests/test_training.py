@@ -472,8 +472,9 @@ def test_each_recipe_beats_the_zero_action_in_a_short_run(tmp_path, system):
 
     system, _, features = system.partition(":")  # "system" or "system:feature kind"
     kind = {"features": features} if features else {}
+    # one run of the recipe (the drone's deploys the best of three: tests/test_restarts.py)
     config = make_config(
-        "sac", system=system, total_steps=20_000, eval_every=20_000, threads=1, **kind
+        "sac", system=system, total_steps=20_000, eval_every=20_000, threads=1, restarts=1, **kind
     )
     summary = SACTrainer(config, tmp_path / "run", progress=False).train()
     width = make_system(system).action_dim

@@ -103,7 +103,7 @@ def run_trial(trial: Trial, root: str | Path) -> dict[str, Any]:
 
 def _train(trial: Trial, folder: Path) -> dict[str, Any]:
     from sdec_trl.training.recipes import make_config
-    from sdec_trl.training.registry import get_algorithm
+    from sdec_trl.training.registry import make_trainer
 
     algo, defining = TRAINED_METHODS[trial.method]
     settings = {**defining, **trial.options()}
@@ -117,7 +117,7 @@ def _train(trial: Trial, folder: Path) -> dict[str, Any]:
         **settings,
     )
     resume = (folder / "config.json").exists()
-    trainer = get_algorithm(algo).trainer_class(config, folder, resume=resume, progress=False)
+    trainer = make_trainer(config, folder, resume=resume, progress=False)
     previous = trainer.elapsed if resume else 0.0  # the seconds of the earlier attempts
     summary = trainer.train()
     evals = summary["evaluations"]

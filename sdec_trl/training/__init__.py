@@ -15,7 +15,8 @@ from sdec_trl.training.config import (
 )
 from sdec_trl.training.dkuc import DKUCTrainer, make_dkuc_components
 from sdec_trl.training.npg import NPGTrainer, make_npg_components
-from sdec_trl.training.registry import ALGORITHMS, get_algorithm, load_run_policy
+from sdec_trl.training.registry import ALGORITHMS, get_algorithm, load_run_policy, make_trainer
+from sdec_trl.training.restarts import RestartsTrainer, restart_seed
 from sdec_trl.training.run import RunDirectory, append_evaluation_row, read_scalar
 from sdec_trl.training.sac import SACTrainer, make_sac_components
 from sdec_trl.training.trainer import Trainer, TrainingDivergedError
@@ -28,6 +29,7 @@ __all__ = [
     "DKUCTrainer",
     "NPGConfig",
     "NPGTrainer",
+    "RestartsTrainer",
     "RunDirectory",
     "SACConfig",
     "SACTrainer",
@@ -42,5 +44,7 @@ __all__ = [
     "make_dkuc_components",
     "make_npg_components",
     "make_sac_components",
+    "make_trainer",
     "read_scalar",
+    "restart_seed",
 ]

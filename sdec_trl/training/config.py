@@ -68,6 +68,16 @@ class TrainConfig:
             on the protocol's, which then reports it without bias. It must differ from
             ``eval_seed``. SAC's evaluations swing between checkpoints (a pendubot seed at -9.0
             after 12.6k steps and -141 after 30k: benchmarks/RESULTS.md, finding 18).
+        restarts: independent runs of this configuration (``1``: one run), restart ``j`` with
+            the seed :func:`~sdec_trl.training.restarts.restart_seed` ``(seed, j)`` (restart 0
+            is the run of ``seed`` itself: its network, features and episodes), each trained
+            for ``total_steps`` in the folder's ``restart_j/``; the policy deployed is the
+            checkpoint with the best validation return over all of them, so ``restarts > 1``
+            needs ``validation_seed``. The environment steps spent are ``restarts *
+            total_steps``. On the drone the outcome of one run depends on its random-feature
+            draw as much as on the rest of its seed (a seed stuck at -4.0 scores -0.32 with
+            another draw: benchmarks/RESULTS.md, finding 51); restarts chosen on validation
+            starts take some of that variance out of the deployed policy.
         checkpoint_every: frames between two checkpoints (0: at every evaluation only).
         terminate: use the system's optional training-time failure termination.
         failure_reward: with ``terminate``, the reward of a failed step, which ends the episode
@@ -89,7 +99,7 @@ class TrainConfig:
     algo: ClassVar[str] = "base"
     #: Fields that may change when a run is resumed (the rest must match the checkpoint).
     resumable_changes: ClassVar[frozenset] = frozenset(
-        {"total_steps", "eval_every", "checkpoint_every", "threads"}
+        {"total_steps", "eval_every", "checkpoint_every", "threads", "restarts"}
     )
 
     system: str = "pendulum"
@@ -101,6 +111,7 @@ class TrainConfig:
     eval_episodes: int = 50
     eval_seed: int = 20_231_124
     validation_seed: int | None = None
+    restarts: int = 1
     checkpoint_every: int = 0
     terminate: bool = False
     failure_reward: float | None = None
@@ -124,8 +135,14 @@ class TrainConfig:
                 f"validation_seed must differ from eval_seed ({self.eval_seed}): a policy chosen "
                 "on the starts that then report it is tuned to its test set."
             )
-        for name in ("total_steps", "num_envs", "eval_every", "eval_episodes"):
+        for name in ("total_steps", "num_envs", "eval_every", "eval_episodes", "restarts"):
             check_int(name, getattr(self, name))
+        if self.restarts > 1 and self.validation_seed is None:
+            raise ValueError(
+                f"restarts={self.restarts} needs validation_seed: the policy deployed is the "
+                "restart with the best return on the validation starts (e.g. validation_seed=7, "
+                "--validation-seed 7)."
+            )
         check_int("checkpoint_every", self.checkpoint_every, 0)
         check_int("threads", self.threads, optional=True)
         if self.terminate and self.system in ("pendulum", "cartpole"):

@@ -20,12 +20,25 @@ def _label(config) -> str:
 
 
 def group_runs(run_dirs: Sequence[str | Path], metric: str = "eval/return_mean") -> dict:
-    """``label -> [(steps, values, seed), ...]``: runs that differ only by seed share a label."""
+    """``label -> [(steps, values, seed), ...]``: runs that differ only by seed share a label;
+    a folder of restarts (``restarts > 1``) counts as its restarts' runs."""
+    from sdec_trl.training.restarts import restart_folder
+
     groups: dict[str, list[tuple[np.ndarray, np.ndarray, int]]] = defaultdict(list)
-    for run_dir in run_dirs:
+    queue = list(run_dirs)
+    while queue:
+        run_dir = queue.pop(0)
         run = RunDirectory(run_dir)
         if not run.config_path.exists():
             raise ValueError(f"{run_dir} is not a run folder (no config.json).")
+        restarts = load_config(run.config_path).restarts
+        if restarts > 1:
+            found = [restart_folder(run_dir, j) for j in range(restarts)]
+            found = [f for f in found if (f / "config.json").exists()]
+            if not found:
+                raise ValueError(f"{run_dir} has no restart trained yet.")
+            queue[:0] = found
+            continue
         rows = read_scalar(run_dir, metric)
         if not rows:
             raise ValueError(f"{run_dir} has no {metric!r} log yet.")

@@ -11,7 +11,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ALGORITHMS", "Algorithm", "get_algorithm", "load_run_policy", "register_algorithm"]
+__all__ = [
+    "ALGORITHMS",
+    "Algorithm",
+    "get_algorithm",
+    "load_run_policy",
+    "make_trainer",
+    "register_algorithm",
+]
 
 
 @dataclass(frozen=True)
@@ -70,12 +77,26 @@ def get_algorithm(name: str, where: str = "") -> Algorithm:
     return ALGORITHMS[name]
 
 
+def make_trainer(config, run_dir, **kwargs):
+    """The trainer of ``config``: its algorithm's, or with ``config.restarts > 1`` a
+    :class:`~sdec_trl.training.restarts.RestartsTrainer` over it; ``kwargs`` as for a
+    :class:`~sdec_trl.training.trainer.Trainer` (``resume``, ``overwrite``, ``progress``,
+    ``system``)."""
+    algorithm = get_algorithm(config.algo)
+    if getattr(config, "restarts", 1) > 1:
+        from sdec_trl.training.restarts import RestartsTrainer
+
+        return RestartsTrainer(config, run_dir, **kwargs)
+    return algorithm.trainer_class(config, run_dir, **kwargs)
+
+
 def load_run_policy(run_dir, checkpoint=None):
     """The trained policy of a run folder, with the system it was trained on.
 
     Args:
         run_dir (str or Path): a run folder of ``sdec-trl train`` (or of a trainer).
-        checkpoint (str or Path, optional): a checkpoint file (default: the run's).
+        checkpoint (str or Path, optional): a checkpoint file (default: the run's; for a run
+            of restarts, its ``best.pt``: the restart chosen on validation starts).
 
     Returns:
         ``(policy, system, config, frames)``: the policy (a TorchRL module; run it under the
@@ -101,13 +122,27 @@ def load_run_policy(run_dir, checkpoint=None):
             "Python: evaluate it from Python with sdec_trl.evaluate_policy on that system, or "
             "train with --system package.module:attribute so the run can find it."
         )
-    state = run.load_checkpoint(checkpoint)
-    if state["config"].differences(config):
+    expected = config
+    if config.restarts > 1:
+        from sdec_trl.training.restarts import restart_config, restart_index
+
+        if checkpoint is None:
+            checkpoint = run.best_path
+            if not checkpoint.exists():
+                raise ValueError(
+                    f"{run_dir} is a run of {config.restarts} restarts without a best.pt yet "
+                    "(it is written when the first restart finishes)."
+                )
+        state = run.load_checkpoint(checkpoint)
+        expected = restart_config(config, restart_index(config, state["config"].seed))
+    else:
+        state = run.load_checkpoint(checkpoint)
+    if state["config"].differences(expected):
         raise ValueError(
             f"the checkpoint does not belong to the run in {run_dir}: "
-            f"{state['config'].differences(config)}"
+            f"{state['config'].differences(expected)}"
         )
     system = make_system(config.system, config.sigma)
     algorithm = get_algorithm(config.algo, f"in {run.config_path}")
-    policy = algorithm.policy_from_checkpoint(config, system, state["algo"])
+    policy = algorithm.policy_from_checkpoint(expected, system, state["algo"])
     return policy, system, config, state["frames"]

@@ -129,6 +129,12 @@ class Trainer:
             raise ValueError(
                 f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config).__name__}."
             )
+        if getattr(config, "restarts", 1) > 1:
+            raise ValueError(
+                f"config.restarts={config.restarts}: {type(self).__name__} trains one run; train "
+                "the restarts with sdec_trl.training.make_trainer(config, run_dir) (a "
+                "RestartsTrainer), or set restarts=1."
+            )
         if system is None:
             if not is_system_spec(config.system):
                 raise ValueError(
