@@ -397,6 +397,26 @@ def test_a_recipe_entry_for_one_noise_level_applies_at_that_level_only(monkeypat
     assert recipes.make_config("sac", system="quadrotor2d", sigma=0.0).actor_horizon == 1
 
 
+def test_the_drones_random_feature_recipe_deploys_the_best_of_three_restarts(tmp_path):
+    from sdec_trl.training import RestartsTrainer, make_trainer
+    from sdec_trl.training.recipes import make_config
+
+    for sigma in (0.0, 1.0):
+        config = make_config("sac", system="quadrotor2d", sigma=sigma)
+        assert (config.restarts, config.validation_seed) == (3, 7)  # finding 52
+    nystrom = make_config("sac", system="quadrotor2d", features="nystrom")
+    assert (nystrom.restarts, nystrom.validation_seed) == (1, None)
+    with pytest.raises(ValueError, match="restarts=3 needs validation_seed"):
+        make_config("sac", system="quadrotor2d", validation_seed=None)
+    small = dict(total_steps=300, warmup_steps=100, num_envs=4, eval_every=300, threads=1)
+    config = make_config("sac", system="quadrotor2d", compile=False, **small)
+    trainer = make_trainer(config, tmp_path / "run", progress=False)
+    assert isinstance(trainer, RestartsTrainer)
+    trainer.close()
+    with pytest.raises(ValueError, match="SACTrainer trains one run"):
+        SACTrainer(config, tmp_path / "other", progress=False)
+
+
 def test_the_drones_nystrom_recipe_draws_landmarks_that_cover_the_hover():
     # drawn from the observation box, 512 landmarks reproduce about 2 % of the kernel about
     # the hover (finding 28); the recipe's box about the "near" region reproduces most of it

@@ -131,9 +131,17 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
         # (-4.41) (finding 40); own seeds 5, 6 at sigma 1 chosen -2.30 against -4.65 (finding
         # 43). A tenth of the training cost (30): better at sigma 0 on own seeds 3, 4 (-0.45
         # against -0.86), far worse on seeds 5, 6 (-12.3 against -0.71) and at sigma 1 (-7.9
-        # against -2.7; finding 44)
+        # against -2.7; finding 44). And three restarts, the one deployed chosen on validation
+        # starts of seed 7 (restarts, validation_seed; 3 x the steps and the wall-clock): one
+        # run's outcome depends on its feature draw as much as on the rest of its seed
+        # (finding 51) and its validation return tells a stuck run from a good one; on own
+        # seeds (eval seed 7, validation seed 8, 40k) the better of two runs on validation
+        # starts, chosen -0.62 against one run's -1.16 at sigma 0 (seeds 3-10 in pairs) and
+        # -2.25 against -2.49 at sigma 1 (seeds 3-6; finding 52)
         "quadrotor2d": {
-            "rff": dict(_DRONE_RFF, actor_average=0.0003, symmetry=True),
+            "rff": dict(
+                _DRONE_RFF, actor_average=0.0003, symmetry=True, restarts=3, validation_seed=7
+            ),
             # Not the actor's loss through ten model steps (actor_horizon 10; 0.08 s), at two
             # to five times the wall-clock: on validation starts at sigma 0 (own seeds 3-10,
             # 40k) chosen mean -1.09 against -1.16 (better on seeds 3, 4, 6, 7, worse on 8-10),
