@@ -177,3 +177,10 @@ def test_a_benchmark_trial_with_restarts(tmp_path):
     (deployed,) = [r for r in rows if r["deployed"] == "True"]
     assert record["selected_mean"] == pytest.approx(float(deployed["chosen_mean"]))
     assert float(deployed["validation_mean"]) == max(float(r["validation_mean"]) for r in rows)
+    # restarts trained before the trial's launch (a folder of finished restarts, read back)
+    # count in its seconds
+    for name in ("trial.json", "config.json", ".sdec-trl-run"):  # only the restarts stay
+        (tmp_path / "runs" / trial.name / name).unlink()
+    again = run_trial(trial, tmp_path)
+    assert not again["skipped"] and again["selected_mean"] == record["selected_mean"]
+    assert again["wall_s"] >= sum(float(r["elapsed_s"]) for r in rows)

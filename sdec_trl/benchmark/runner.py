@@ -118,7 +118,9 @@ def _train(trial: Trial, folder: Path) -> dict[str, Any]:
     )
     resume = (folder / "config.json").exists()
     trainer = make_trainer(config, folder, resume=resume, progress=False)
-    previous = trainer.elapsed if resume else 0.0  # the seconds of the earlier attempts
+    # the seconds trained before this launch: a resumed run's, or the restarts a folder of
+    # restarts already holds (0 for a new run)
+    previous = trainer.elapsed
     summary = trainer.train()
     evals = summary["evaluations"]
     best = max(evals, key=lambda e: e["mean"])
