@@ -31,9 +31,9 @@ def group_runs(run_dirs: Sequence[str | Path], metric: str = "eval/return_mean")
         run = RunDirectory(run_dir)
         if not run.config_path.exists():
             raise ValueError(f"{run_dir} is not a run folder (no config.json).")
-        restarts = load_config(run.config_path).restarts
-        if restarts > 1:
-            found = [restart_folder(run_dir, j) for j in range(restarts)]
+        config = load_config(run.config_path)
+        if config.restarts > 1:
+            found = [restart_folder(run_dir, j) for j in range(config.restarts)]
             found = [f for f in found if (f / "config.json").exists()]
             if not found:
                 raise ValueError(f"{run_dir} has no restart trained yet.")
@@ -43,7 +43,6 @@ def group_runs(run_dirs: Sequence[str | Path], metric: str = "eval/return_mean")
         if not rows:
             raise ValueError(f"{run_dir} has no {metric!r} log yet.")
         steps, values = (np.asarray(c, dtype=float) for c in zip(*rows))
-        config = load_config(run.config_path)
         groups[_label(config)].append((steps, values, config.seed))
     return dict(groups)
 

@@ -82,12 +82,11 @@ def make_trainer(config, run_dir, **kwargs):
     :class:`~sdec_trl.training.restarts.RestartsTrainer` over it; ``kwargs`` as for a
     :class:`~sdec_trl.training.trainer.Trainer` (``resume``, ``overwrite``, ``progress``,
     ``system``)."""
-    algorithm = get_algorithm(config.algo)
     if getattr(config, "restarts", 1) > 1:
         from sdec_trl.training.restarts import RestartsTrainer
 
         return RestartsTrainer(config, run_dir, **kwargs)
-    return algorithm.trainer_class(config, run_dir, **kwargs)
+    return get_algorithm(config.algo).trainer_class(config, run_dir, **kwargs)
 
 
 def load_run_policy(run_dir, checkpoint=None):
