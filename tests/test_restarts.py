@@ -114,10 +114,9 @@ def test_restarts_resume_where_they_stopped(tmp_path):
     assert [(restart_folder(run, j) / "checkpoint.pt").stat().st_mtime_ns for j in range(2)] == (
         stamps
     )
-    assert summary["restarts"][:2] == done["restarts"][:2] or all(
-        a["validation_mean"] == b["validation_mean"]
-        for a, b in zip(summary["restarts"][:2], done["restarts"], strict=True)
-    )
+    keys = ("seed", "frames", "validation_mean", "chosen_frames", "chosen_mean", "final_mean")
+    for again, before in zip(summary["restarts"][:2], done["restarts"], strict=True):
+        assert {k: again[k] for k in keys} == {k: before[k] for k in keys}  # read back
     # another configuration is refused, as for any run
     with pytest.raises(ValueError, match="comes from another configuration"):
         RestartsTrainer(
