@@ -397,15 +397,17 @@ def test_a_recipe_entry_for_one_noise_level_applies_at_that_level_only(monkeypat
     assert recipes.make_config("sac", system="quadrotor2d", sigma=0.0).actor_horizon == 1
 
 
-def test_the_drones_random_feature_recipe_deploys_the_best_of_three_restarts(tmp_path):
+def test_the_drones_spectral_recipes_deploy_the_best_of_three_restarts(tmp_path):
     from sdec_trl.training import RestartsTrainer, make_trainer
     from sdec_trl.training.recipes import make_config
 
     for sigma in (0.0, 1.0):
         config = make_config("sac", system="quadrotor2d", sigma=sigma)
         assert (config.restarts, config.validation_seed) == (3, 7)  # finding 52
-    nystrom = make_config("sac", system="quadrotor2d", features="nystrom")
-    assert (nystrom.restarts, nystrom.validation_seed) == (1, None)
+        nystrom = make_config("sac", system="quadrotor2d", features="nystrom", sigma=sigma)
+        assert (nystrom.restarts, nystrom.validation_seed) == (3, 7)  # findings 53, 54
+    mlp = make_config("sac", system="quadrotor2d", features="mlp")
+    assert (mlp.restarts, mlp.validation_seed) == (1, None)
     with pytest.raises(ValueError, match="restarts=3 needs validation_seed"):
         make_config("sac", system="quadrotor2d", validation_seed=None)
     small = dict(total_steps=300, warmup_steps=100, num_envs=4, eval_every=300, threads=1)

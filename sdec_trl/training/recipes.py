@@ -153,11 +153,17 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             # 0.041); on validation starts (own seeds 3, 4, sigma 0, 20k) best / last -1.23 /
             # -1.23 and -2.30 / -4.18 against -8.49 / -22.99 and -24.65 / -27.78 (finding 28).
             # Not the averaged actor: mixed on the same runs (best -2.05 and -0.84, last -2.05
-            # and -4.62; finding 30)
+            # and -4.62; finding 30). And three restarts, the one deployed chosen on validation
+            # starts of seed 7, as for the random features: on own seeds 3-6 (eval seed 7,
+            # validation seed 8, 40k) one run deploys -1.71 / -4.53, the best of three on
+            # validation starts -1.06 / -3.05 (simulated over the four seeds' triples; the rule
+            # set before the protocol run, finding 53; on the protocol finding 54)
             "nystrom": dict(
                 _DRONE_RFF,
                 landmark_low=NEAR_OBSERVATION_BOX[0],
                 landmark_high=NEAR_OBSERVATION_BOX[1],
+                restarts=3,
+                validation_seed=7,
             ),
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
