@@ -397,7 +397,7 @@ def test_a_recipe_entry_for_one_noise_level_applies_at_that_level_only(monkeypat
     assert recipes.make_config("sac", system="quadrotor2d", sigma=0.0).actor_horizon == 1
 
 
-def test_the_drones_spectral_recipes_deploy_the_best_of_three_restarts(tmp_path):
+def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
     from sdec_trl.training import RestartsTrainer, make_trainer
     from sdec_trl.training.recipes import make_config
 
@@ -408,6 +408,11 @@ def test_the_drones_spectral_recipes_deploy_the_best_of_three_restarts(tmp_path)
         assert (nystrom.restarts, nystrom.validation_seed) == (3, 7)  # findings 53, 54
     mlp = make_config("sac", system="quadrotor2d", features="mlp")
     assert (mlp.restarts, mlp.validation_seed) == (1, None)
+    # the pendubot's random features take them at sigma 1 only (finding 55)
+    pendubot = {s: make_config("sac", system="pendubot", sigma=s) for s in (0.0, 1.0)}
+    assert (pendubot[1.0].restarts, pendubot[1.0].validation_seed) == (3, 7)
+    assert pendubot[0.0].restarts == 1
+    assert make_config("sac", system="pendubot", sigma=1.0, features="nystrom").restarts == 1
     with pytest.raises(ValueError, match="restarts=3 needs validation_seed"):
         make_config("sac", system="quadrotor2d", validation_seed=None)
     small = dict(total_steps=300, warmup_steps=100, num_envs=4, eval_every=300, threads=1)

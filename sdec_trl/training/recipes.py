@@ -71,6 +71,12 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
                 "critic_fit_after": 20_000,
                 "symmetry": True,
             },
+            # and at sigma 1 three restarts, the one deployed chosen on validation starts of
+            # seed 7 (as the drone's; 150k steps in all): on own seeds 3-6 (eval seed 7,
+            # validation seed 8, 50k) one run deploys -11.25, the best of three on validation
+            # starts -9.89 (simulated over the four seeds' triples; the rule set before the runs
+            # reported; finding 55)
+            ("rff", 1.0): {"restarts": 3, "validation_seed": 7},
             # Nystrom: the same least-squares phase after 20k; on the protocol (3 seeds, 50k,
             # chosen on validation starts) -8.31 / -11.7 against SGD's -10.69 / -13.28 at 30k
             # (sigma 0 / 1; finding 24)
