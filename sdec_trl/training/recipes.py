@@ -75,7 +75,7 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             # seed 7 (as the drone's; 150k steps in all): on own seeds 3-6 (eval seed 7,
             # validation seed 8, 50k) one run deploys -11.25, the best of three on validation
             # starts -9.89 (simulated over the four seeds' triples; the rule set before the runs
-            # reported; finding 55)
+            # reported); on the protocol -9.28 against one run's -10.08 the same day (finding 55)
             ("rff", 1.0): {"restarts": 3, "validation_seed": 7},
             # Nystrom: the same least-squares phase after 20k; on the protocol (3 seeds, 50k,
             # chosen on validation starts) -8.31 / -11.7 against SGD's -10.69 / -13.28 at 30k
@@ -163,7 +163,9 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             # starts of seed 7, as for the random features: on own seeds 3-6 (eval seed 7,
             # validation seed 8, 40k) one run deploys -1.71 / -4.53, the best of three on
             # validation starts -1.06 / -3.05 (simulated over the four seeds' triples; the rule
-            # set before the protocol run, finding 53; on the protocol finding 54)
+            # set before the protocol run, finding 53); on the protocol -0.941 / -2.481 against
+            # one run's -1.420 / -2.481 the same day (at sigma 1 restart 0 won on every seed;
+            # finding 54)
             "nystrom": dict(
                 _DRONE_RFF,
                 landmark_low=NEAR_OBSERVATION_BOX[0],
