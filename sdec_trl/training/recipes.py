@@ -36,6 +36,9 @@ _DRONE_COSTED = {
 #: the drone's random-feature recipe (findings 25 and 26; why, at its entry below)
 _DRONE_RFF = dict(_DRONE_COSTED, value_prior=True, target_entropy=-6.0, lr_decay=0.1)
 
+#: three restarts, the one deployed chosen on the validation starts of seed 7 (findings 52-55)
+_BEST_OF_THREE = {"restarts": 3, "validation_seed": 7}
+
 #: ``algo -> system -> feature kind (or "*", or a pair (kind, sigma)) -> settings``.
 RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
     "sac": {
@@ -76,7 +79,7 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             # validation seed 8, 50k) one run deploys -11.25, the best of three on validation
             # starts -9.89 (simulated over the four seeds' triples; the rule set before the runs
             # reported); on the protocol -9.28 against one run's -10.08 the same day (finding 55)
-            ("rff", 1.0): {"restarts": 3, "validation_seed": 7},
+            ("rff", 1.0): _BEST_OF_THREE,
             # Nystrom: the same least-squares phase after 20k; on the protocol (3 seeds, 50k,
             # chosen on validation starts) -8.31 / -11.7 against SGD's -10.69 / -13.28 at 30k
             # (sigma 0 / 1; finding 24)
@@ -145,9 +148,7 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
         # starts, chosen -0.62 against one run's -1.16 at sigma 0 (seeds 3-10 in pairs) and
         # -2.25 against -2.49 at sigma 1 (seeds 3-6; finding 52)
         "quadrotor2d": {
-            "rff": dict(
-                _DRONE_RFF, actor_average=0.0003, symmetry=True, restarts=3, validation_seed=7
-            ),
+            "rff": dict(_DRONE_RFF, actor_average=0.0003, symmetry=True, **_BEST_OF_THREE),
             # Not the actor's loss through ten model steps (actor_horizon 10; 0.08 s), at two
             # to five times the wall-clock: on validation starts at sigma 0 (own seeds 3-10,
             # 40k) chosen mean -1.09 against -1.16 (better on seeds 3, 4, 6, 7, worse on 8-10),
@@ -170,8 +171,7 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
                 _DRONE_RFF,
                 landmark_low=NEAR_OBSERVATION_BOX[0],
                 landmark_high=NEAR_OBSERVATION_BOX[1],
-                restarts=3,
-                validation_seed=7,
+                **_BEST_OF_THREE,
             ),
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
