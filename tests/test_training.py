@@ -406,6 +406,8 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
         assert (config.restarts, config.validation_seed) == (3, 7)  # finding 52
         nystrom = make_config("sac", system="quadrotor2d", features="nystrom", sigma=sigma)
         assert (nystrom.restarts, nystrom.validation_seed) == (3, 7)  # findings 53, 54
+        assert nystrom.symmetry is (sigma == 1.0)  # finding 56
+        assert nystrom.landmark_low is not None  # the kind's own entry still applies
     mlp = make_config("sac", system="quadrotor2d", features="mlp")
     assert (mlp.restarts, mlp.validation_seed) == (1, None)
     # the pendubot's random features take them at sigma 1 only (finding 55)

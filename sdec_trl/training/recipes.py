@@ -173,6 +173,12 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
                 landmark_high=NEAR_OBSERVATION_BOX[1],
                 **_BEST_OF_THREE,
             ),
+            # and at sigma 1 the reflection symmetry, as the random features have it: on own
+            # seeds 3-6 (eval seed 7, validation seed 8, 40k, one run each, the same day) one
+            # run deploys -2.49 against -4.69 without it, the best of three on validation starts
+            # -2.06 against -4.04 (simulated; the rule set before the runs reported, finding 56);
+            # sigma 0 was not measured with it
+            ("nystrom", 1.0): {"symmetry": True},
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
             # -100 the validation starts (--eval-seed 7) give -7.4 and -25.1 at 40k steps (seeds
