@@ -176,8 +176,9 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             # and at sigma 1 the reflection symmetry, as the random features have it: on own
             # seeds 3-6 (eval seed 7, validation seed 8, 40k, one run each, the same day) one
             # run deploys -2.49 against -4.69 without it, the best of three on validation starts
-            # -2.06 against -4.04 (simulated; the rule set before the runs reported, finding 56);
-            # sigma 0 was not measured with it
+            # -2.06 against -4.04 (simulated; the rule set before the runs reported); on the
+            # protocol, with the three restarts, -1.889 against -2.481 (finding 56; restart 0
+            # alone -2.78: the restarts' spread carried it); sigma 0 was not measured with it
             ("nystrom", 1.0): {"symmetry": True},
             # the MLP critic: termination with a price on failure. Unpriced, a failure ends the
             # costs and spinning over is the training problem's optimum (finding 16); priced at
