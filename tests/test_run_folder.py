@@ -5,6 +5,7 @@ import math
 import os
 import pickletools
 import re
+import warnings
 
 import pytest
 import torch
@@ -397,6 +398,22 @@ def test_resume_with_fewer_steps_than_trained_is_refused(tmp_path, trained_run, 
     assert "has trained 400 frames already" in capsys.readouterr().err
     assert snapshot(run) == before
     assert train_cli(run, "--resume", steps=400) == 0  # a finished run resumes to a no-op
+
+
+def test_resuming_a_decaying_run_with_another_length_warns_that_its_schedule_jumps(tmp_path):
+    # lr_decay's cosine runs over total_steps: a longer resume re-times it mid-run (found when a
+    # 5,000-step check of a 40,000-step drone run differed from its first update on; finding 56)
+    from sdec_trl.training.run import _check_same_run
+
+    decaying = SACConfig(total_steps=4000, lr_decay=0.1)
+    with pytest.warns(
+        UserWarning, match=r"total_steps 8000 \(its run had 4000\) re-times lr_decay=0.1"
+    ):
+        _check_same_run(decaying, SACConfig(total_steps=8000, lr_decay=0.1), tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _check_same_run(decaying, SACConfig(total_steps=4000, lr_decay=0.1), tmp_path)
+        _check_same_run(SACConfig(total_steps=4000), SACConfig(total_steps=8000), tmp_path)
 
 
 def test_zero_width_hidden_layers_are_refused():
