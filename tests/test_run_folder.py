@@ -403,17 +403,22 @@ def test_resume_with_fewer_steps_than_trained_is_refused(tmp_path, trained_run, 
 def test_resuming_a_decaying_run_with_another_length_warns_that_its_schedule_jumps(tmp_path):
     # lr_decay's cosine runs over total_steps: a longer resume re-times it mid-run (found when a
     # 5,000-step check of a 40,000-step drone run differed from its first update on; finding 56)
-    from sdec_trl.training.run import _check_same_run
-
-    decaying = SACConfig(total_steps=4000, lr_decay=0.1)
+    SACTrainer(tiny(lr_decay=0.1), tmp_path / "run", progress=False).train()
     with pytest.warns(
-        UserWarning, match=r"total_steps 8000 \(its run had 4000\) re-times lr_decay=0.1"
+        UserWarning,
+        match=r"at 800 frames with total_steps 1600 \(its run had 800\) re-times lr_decay=0.1: "
+        r"the learning rates jump from 0.1 to 0.55 times",
     ):
-        _check_same_run(decaying, SACConfig(total_steps=8000, lr_decay=0.1), tmp_path)
+        SACTrainer(tiny(lr_decay=0.1, total_steps=1600), tmp_path / "run", resume=True).close()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        _check_same_run(decaying, SACConfig(total_steps=4000, lr_decay=0.1), tmp_path)
-        _check_same_run(SACConfig(total_steps=4000), SACConfig(total_steps=8000), tmp_path)
+        SACTrainer(tiny(lr_decay=0.1), tmp_path / "run", resume=True, progress=False).close()
+        # no checkpoint yet: the resumed run starts over, nothing is re-timed
+        SACTrainer(tiny(lr_decay=0.1), tmp_path / "fresh", progress=False).close()
+        fresh = tiny(lr_decay=0.1, total_steps=1600)
+        SACTrainer(fresh, tmp_path / "fresh", resume=True, progress=False).close()
+        SACTrainer(tiny(), tmp_path / "constant", progress=False).train()
+        SACTrainer(tiny(total_steps=1600), tmp_path / "constant", resume=True).close()
 
 
 def test_zero_width_hidden_layers_are_refused():

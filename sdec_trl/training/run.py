@@ -24,7 +24,6 @@ import csv
 import json
 import os
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -257,16 +256,6 @@ def _check_same_run(stored: TrainConfig, config: TrainConfig, path: Path) -> Non
             f"the checkpoint in {path} comes from another configuration ({listed}). "
             "Resume with the same settings (only total_steps, eval_every, "
             "checkpoint_every and threads may change) or use another folder."
-        )
-    decay = getattr(config, "lr_decay", 1.0)
-    if decay != 1.0 and stored.total_steps != config.total_steps:
-        warnings.warn(
-            f"resuming {path} with total_steps {config.total_steps} (its run had "
-            f"{stored.total_steps}) re-times lr_decay={decay}: the learning rates' cosine runs "
-            "over the new total from the frames reached, so they jump there, and the run is not "
-            f"the one a single run of {config.total_steps} steps would have been.",
-            UserWarning,
-            stacklevel=3,
         )
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+import warnings
 from typing import Any
 
 import torch
@@ -417,6 +418,23 @@ class SACTrainer(RoundsTrainer):
                 else {"averaged_actor": self.averaged_actor.state_dict()}
             ),
         }
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        super()._restore(state)
+        cfg, trained = self.config, state["config"].total_steps
+        if cfg.lr_decay != 1.0 and trained != cfg.total_steps and cfg.total_steps >= self.frames:
+            # the schedule runs over total_steps (lr_factor): another length re-times it here
+            before = lr_factor(self.frames, trained, cfg.lr_decay)
+            after = lr_factor(self.frames, cfg.total_steps, cfg.lr_decay)
+            warnings.warn(
+                f"resuming {self.run.path} at {self.frames} frames with total_steps "
+                f"{cfg.total_steps} (its run had {trained}) re-times lr_decay={cfg.lr_decay}: the "
+                f"learning rates jump from {before:.3g} to {after:.3g} times their initial values "
+                f"there, so the run is not the one a single run of {cfg.total_steps} steps "
+                "would have been.",
+                UserWarning,
+                stacklevel=4,
+            )
 
     def load_algo_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
