@@ -682,6 +682,38 @@ def test_centred_ridge_fit_shrinks_the_weights_and_leaves_the_bias_free():
         centred_ridge_fit(psi, z, -1.0)
 
 
+def test_centred_ridge_fit_of_two_heads_on_two_threads_equals_one_fit_per_head():
+    """The twin heads' fit ([2, n, k], k = 256) on two threads equals each head's own fit on one
+    thread: torch's batched LU races there (pytorch/pytorch#142815; the pendubot's recipe
+    stopped at its first least-squares round), the Cholesky solve does not. With ridge 0 on
+    rank-deficient features the fit is the minimum-norm one: finite, and exact on targets in
+    the features' span."""
+    g = torch.Generator().manual_seed(3)
+    n, k, lam = 1200, 256, 1e-3
+    psi = torch.randn(2, n, k, generator=g, dtype=torch.float64)
+    z = psi[0] @ torch.randn(k, generator=g, dtype=torch.float64) + 0.1 * torch.randn(
+        n, generator=g, dtype=torch.float64
+    )
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        w, b = centred_ridge_fit(psi, z, lam)
+        low = torch.randn(2, n, 8, generator=g, dtype=torch.float64) @ torch.randn(
+            8, k, generator=g, dtype=torch.float64
+        )
+        in_span = low[0] @ torch.randn(k, generator=g, dtype=torch.float64) + 2.0
+        w_low, b_low = centred_ridge_fit(low, in_span, 0.0)
+        torch.set_num_threads(1)
+        per_head = [centred_ridge_fit(psi[j], z, lam) for j in range(2)]
+    finally:
+        torch.set_num_threads(threads)
+    torch.testing.assert_close(w, torch.stack([p[0] for p in per_head]), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(b, torch.stack([p[1] for p in per_head]), rtol=1e-10, atol=1e-12)
+    assert torch.isfinite(w_low).all()
+    fitted = (low[0] @ w_low[0].unsqueeze(-1)).squeeze(-1) + b_low[0]
+    torch.testing.assert_close(fitted, in_span, rtol=0, atol=1e-8)
+
+
 def _lookahead_by_hand(loss, system, td, horizon, alpha, seed, reward_scale=1.0):
     """The actor loss of ``actor_horizon = horizon`` restated step by step, with the draws of
     ``SpectralSACLoss.forward`` in its order (the target's, then the actor's at ``s``, then per

@@ -222,6 +222,26 @@ def test_the_least_squares_critic_fits_the_last_window_of_frames(tmp_path):
     assert bool(found(drawn, recent).all()) and not bool(found(drawn, older).any())
 
 
+def test_the_least_squares_fit_of_independent_heads_trains_on_two_threads(tmp_path):
+    """The pendubot's recipe fits two independent heads of 2048 features by least squares; on
+    two threads torch's batched LU stopped that run at its first fit (pytorch/pytorch#142815).
+    Two heads of 256 features on two threads, a few fits: the run ends with finite fits."""
+    config = tiny(
+        critic_fit="lstsq",
+        critic_fit_after=400,
+        independent_heads=True,
+        num_features=256,
+        threads=2,
+    )
+    before = torch.get_num_threads()
+    try:
+        SACTrainer(config, tmp_path / "run", progress=False).train()
+    finally:
+        torch.set_num_threads(before)
+    fitted = read_scalar(tmp_path / "run", "train/fit_residual_rms")
+    assert len(fitted) >= 3 and all(math.isfinite(v) for _, v in fitted)
+
+
 def test_target_critic_moves_every_target_update_every_updates(tmp_path):
     trainer = SACTrainer(tiny(target_update_every=3), tmp_path / "run", progress=False)
     batch = trainer.env.rollout(8, break_when_any_done=False).reshape(-1)

@@ -110,7 +110,16 @@ def centred_ridge_fit(
                 f"anchor must end with the {k} features, got shape {tuple(anchor.shape)}."
             )
         rhs = rhs + ridge * anchor.to(f64).unsqueeze(-1)
-    weight = torch.linalg.solve(gram, rhs).squeeze(-1)  # [*H, k]
+    # Cholesky, not torch.linalg.solve: the matrix is symmetric positive (semi)definite, and
+    # torch's batched LU on the CPU races for k above about 150 with more than one thread
+    # (MKL's "Parameter 6 was incorrect on entry to DLASWP", then "Pivots given to lu_solve
+    # must all be greater or equal to 1"; pytorch/pytorch#142815, open in torch 2.13): the
+    # twin heads' fit ([2, n, 2048]) stopped every run on two threads
+    chol, info = torch.linalg.cholesky_ex(gram)
+    if bool((info == 0).all()):
+        weight = torch.cholesky_solve(rhs, chol).squeeze(-1)  # [*H, k]
+    else:  # singular (ridge 0 on rank-deficient features): the minimum-norm solution
+        weight = torch.linalg.lstsq(gram, rhs, driver="gelsd").solution.squeeze(-1)
     bias = mean_z - (mean_psi.squeeze(-2) * weight).sum(-1, keepdim=True)  # [*H, 1]
     return weight, bias
 
