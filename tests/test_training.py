@@ -435,6 +435,12 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
     assert (pendubot[1.0].restarts, pendubot[1.0].validation_seed) == (3, 7)
     assert pendubot[0.0].restarts == 1
     assert make_config("sac", system="pendubot", sigma=1.0, features="nystrom").restarts == 1
+    # and its Nystrom features the reflection symmetry at sigma 0 only (finding 59)
+    pendubot_nystrom = {
+        s: make_config("sac", system="pendubot", sigma=s, features="nystrom") for s in (0.0, 1.0)
+    }
+    assert pendubot_nystrom[0.0].symmetry and not pendubot_nystrom[1.0].symmetry
+    assert pendubot_nystrom[0.0].critic_fit == "lstsq"  # the kind's own entry still applies
     with pytest.raises(ValueError, match="restarts=3 needs validation_seed"):
         make_config("sac", system="quadrotor2d", validation_seed=None)
     small = dict(total_steps=300, warmup_steps=100, num_envs=4, eval_every=300, threads=1)
