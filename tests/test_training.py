@@ -430,10 +430,12 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
         assert nystrom.landmark_low is not None  # the kind's own entry still applies
     mlp = make_config("sac", system="quadrotor2d", features="mlp")
     assert (mlp.restarts, mlp.validation_seed) == (1, None)
-    # the pendubot's random features take them at sigma 1 only (finding 55)
-    pendubot = {s: make_config("sac", system="pendubot", sigma=s) for s in (0.0, 1.0)}
-    assert (pendubot[1.0].restarts, pendubot[1.0].validation_seed) == (3, 7)
-    assert pendubot[0.0].restarts == 1
+    # the pendubot's random features take them at sigma 1 (finding 55) and 0 (finding 59)
+    for sigma in (0.0, 1.0):
+        pendubot = make_config("sac", system="pendubot", sigma=sigma)
+        assert (pendubot.restarts, pendubot.validation_seed) == (3, 7)
+        assert pendubot.symmetry and pendubot.critic_fit == "lstsq"
+    assert make_config("sac", system="pendubot", sigma=0.5).restarts == 1
     assert make_config("sac", system="pendubot", sigma=1.0, features="nystrom").restarts == 1
     # and its Nystrom features the reflection symmetry at sigma 0 only (finding 59)
     pendubot_nystrom = {
