@@ -97,7 +97,8 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             # and at sigma 0 the reflection symmetry, as the random features have it: on own
             # seeds 3, 4 (eval seed 7, validation seed 8, 50k) chosen -5.43 / -5.34 against
             # -6.83 / -8.70 without it the same day, at 1.65 times the wall-clock (the rule set
-            # before the runs reported; sigma 1 not measured; finding 59)
+            # before the runs reported; sigma 1 not measured); on the protocol (3 seeds, 50k,
+            # chosen on validation starts) -5.14 against -8.31 (finding 59)
             ("nystrom", 0.0): {"symmetry": True},
         },
         # random features: the actor's loss through 50 steps of the model before the critic
