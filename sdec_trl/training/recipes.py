@@ -82,7 +82,8 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             ("rff", 1.0): _BEST_OF_THREE,
             # and at sigma 0 as well: on own seeds 3-6 (the same starts, 50k) one run deploys
             # -5.43, the best of three on validation starts -4.87 (simulated over the four
-            # seeds' triples, the rule set before the runs; finding 59)
+            # seeds' triples, the rule set before the runs); on the protocol -5.74 against
+            # restart 0's -6.19 the same day (finding 59)
             ("rff", 0.0): _BEST_OF_THREE,
             # Nystrom: the same least-squares phase after 20k; on the protocol (3 seeds, 50k,
             # chosen on validation starts) -8.31 / -11.7 against SGD's -10.69 / -13.28 at 30k
