@@ -437,12 +437,12 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
         assert pendubot.symmetry and pendubot.critic_fit == "lstsq"
     assert make_config("sac", system="pendubot", sigma=0.5).restarts == 1
     assert make_config("sac", system="pendubot", sigma=1.0, features="nystrom").restarts == 1
-    # and its Nystrom features the reflection symmetry at sigma 0 only (finding 59)
-    pendubot_nystrom = {
-        s: make_config("sac", system="pendubot", sigma=s, features="nystrom") for s in (0.0, 1.0)
-    }
-    assert pendubot_nystrom[0.0].symmetry and not pendubot_nystrom[1.0].symmetry
-    assert pendubot_nystrom[0.0].critic_fit == "lstsq"  # the kind's own entry still applies
+    # and its Nystrom features the reflection symmetry at both (findings 59 and 60)
+    for sigma in (0.0, 1.0):
+        pendubot_nystrom = make_config("sac", system="pendubot", sigma=sigma, features="nystrom")
+        assert pendubot_nystrom.symmetry and pendubot_nystrom.critic_fit == "lstsq"
+    unsymmetric = make_config("sac", system="pendubot", features="nystrom", symmetry=False)
+    assert not unsymmetric.symmetry  # an argument still overrides the recipe
     with pytest.raises(ValueError, match="restarts=3 needs validation_seed"):
         make_config("sac", system="quadrotor2d", validation_seed=None)
     small = dict(total_steps=300, warmup_steps=100, num_envs=4, eval_every=300, threads=1)

@@ -87,20 +87,20 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             ("rff", 0.0): _BEST_OF_THREE,
             # Nystrom: the same least-squares phase after 20k; on the protocol (3 seeds, 50k,
             # chosen on validation starts) -8.31 / -11.7 against SGD's -10.69 / -13.28 at 30k
-            # (sigma 0 / 1; finding 24)
+            # (sigma 0 / 1; finding 24); and the reflection symmetry, as the random features
+            # have it: on own seeds 3, 4 (eval seed 7, validation seed 8, 50k) chosen -5.43 /
+            # -5.34 against -6.83 / -8.70 without it at sigma 0, -9.66 / -10.78 against
+            # -11.51 / -12.41 at sigma 1, at 1.3-1.7 times the wall-clock (each rule set
+            # before its runs reported); on the protocol at sigma 0 (3 seeds, 50k, chosen on
+            # validation starts) -5.14 against -8.31 (finding 59; sigma 1: finding 60)
             "nystrom": {
                 "terminate": True,
                 "bandwidth_scales": (1.0, 1.0, 1.0, 1.0, 2.0, 3.0),
                 "value_cap": True,
                 "critic_fit": "lstsq",
                 "critic_fit_after": 20_000,
+                "symmetry": True,
             },
-            # and at sigma 0 the reflection symmetry, as the random features have it: on own
-            # seeds 3, 4 (eval seed 7, validation seed 8, 50k) chosen -5.43 / -5.34 against
-            # -6.83 / -8.70 without it the same day, at 1.65 times the wall-clock (the rule set
-            # before the runs reported; sigma 1 not measured); on the protocol (3 seeds, 50k,
-            # chosen on validation starts) -5.14 against -8.31 (finding 59)
-            ("nystrom", 0.0): {"symmetry": True},
         },
         # random features: the actor's loss through 50 steps of the model before the critic
         # (actor_horizon; one second, over which the pole's unstable mode grows 200-fold): an
