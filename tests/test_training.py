@@ -443,6 +443,9 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
         assert pendubot_nystrom.symmetry and pendubot_nystrom.critic_fit == "lstsq"
     unsymmetric = make_config("sac", system="pendubot", features="nystrom", symmetry=False)
     assert not unsymmetric.symmetry  # an argument still overrides the recipe
+    # and three restarts at sigma 0 (finding 60)
+    nystrom_restarts = make_config("sac", system="pendubot", sigma=0.0, features="nystrom")
+    assert (nystrom_restarts.restarts, nystrom_restarts.validation_seed) == (3, 7)
     with pytest.raises(ValueError, match="restarts=3 needs validation_seed"):
         make_config("sac", system="quadrotor2d", validation_seed=None)
     small = dict(total_steps=300, warmup_steps=100, num_envs=4, eval_every=300, threads=1)
