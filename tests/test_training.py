@@ -436,16 +436,15 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
         assert (pendubot.restarts, pendubot.validation_seed) == (3, 7)
         assert pendubot.symmetry and pendubot.critic_fit == "lstsq"
     assert make_config("sac", system="pendubot", sigma=0.5).restarts == 1
-    assert make_config("sac", system="pendubot", sigma=1.0, features="nystrom").restarts == 1
-    # and its Nystrom features the reflection symmetry at both (findings 59 and 60)
+    # and its Nystrom features the reflection symmetry at both, three restarts at sigma 0
+    # only (findings 59 and 60)
     for sigma in (0.0, 1.0):
         pendubot_nystrom = make_config("sac", system="pendubot", sigma=sigma, features="nystrom")
         assert pendubot_nystrom.symmetry and pendubot_nystrom.critic_fit == "lstsq"
+        restarts = (3, 7) if sigma == 0.0 else (1, None)
+        assert (pendubot_nystrom.restarts, pendubot_nystrom.validation_seed) == restarts
     unsymmetric = make_config("sac", system="pendubot", features="nystrom", symmetry=False)
     assert not unsymmetric.symmetry  # an argument still overrides the recipe
-    # and three restarts at sigma 0 (finding 60)
-    nystrom_restarts = make_config("sac", system="pendubot", sigma=0.0, features="nystrom")
-    assert (nystrom_restarts.restarts, nystrom_restarts.validation_seed) == (3, 7)
     with pytest.raises(ValueError, match="restarts=3 needs validation_seed"):
         make_config("sac", system="quadrotor2d", validation_seed=None)
     small = dict(total_steps=300, warmup_steps=100, num_envs=4, eval_every=300, threads=1)
