@@ -213,14 +213,15 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
     # and the action's effect on (cos, sin) has the opposite sign to the bottom's: windows
     # weighted towards the goal and short episodes (more starts) give -1237 / -584 / -1043
     # (seeds 0-2) against -1474 / -1473 / -1478 with the defaults
-    # The cart-pole at sigma 1: three restarts, the one deployed chosen on the validation
-    # starts of seed 7, as SDEC's restarts (3 x the steps): on own seeds 3-6 (validation
-    # starts of seed 8, scored on those of seed 7) one run deploys -752.5, the best of three
-    # -737.9 (finding 61, decided by a rule set before the runs)
+    # The cart-pole: three restarts, the one deployed chosen on the validation starts of
+    # seed 7, as SDEC's restarts (3 x the steps): on own seeds 3-6 (validation starts of
+    # seed 8, scored on those of seed 7) one run deploys -752.5 at sigma 1 and -747.8 at
+    # sigma 0, the best of three -737.9 and -724.5 (finding 61, decided by a rule set before
+    # the runs)
     "dkuc": {
         "pendulum": {"*": {"reset_probability": 0.1, "goal_weighting": 10.0}},
         "quadrotor2d": {"*": {"mpc_horizon": 60}},
-        "cartpole": {("*", 1.0): _BEST_OF_THREE},
+        "cartpole": {"*": _BEST_OF_THREE},
     },
 }
 
