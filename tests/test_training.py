@@ -443,11 +443,11 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
         assert pendubot_nystrom.symmetry and pendubot_nystrom.critic_fit == "lstsq"
         restarts = (3, 7) if sigma == 0.0 else (1, None)
         assert (pendubot_nystrom.restarts, pendubot_nystrom.validation_seed) == restarts
-    # DKUC's cart-pole at both sigmas (finding 61)
-    for sigma in (0.0, 1.0):
-        dkuc = make_config("dkuc", system="cartpole", sigma=sigma)
-        assert (dkuc.restarts, dkuc.validation_seed) == (3, 7)
-    assert make_config("dkuc", system="pendulum", sigma=1.0).restarts == 1
+    # DKUC takes none: on the cart-pole they would spend 3 x SDEC's budget (finding 61)
+    for system in ("pendulum", "cartpole"):
+        for sigma in (0.0, 1.0):
+            dkuc = make_config("dkuc", system=system, sigma=sigma)
+            assert (dkuc.restarts, dkuc.validation_seed) == (1, None)
     unsymmetric = make_config("sac", system="pendubot", features="nystrom", symmetry=False)
     assert not unsymmetric.symmetry  # an argument still overrides the recipe
     with pytest.raises(ValueError, match="restarts=3 needs validation_seed"):

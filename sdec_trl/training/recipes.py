@@ -213,15 +213,14 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
     # and the action's effect on (cos, sin) has the opposite sign to the bottom's: windows
     # weighted towards the goal and short episodes (more starts) give -1237 / -584 / -1043
     # (seeds 0-2) against -1474 / -1473 / -1478 with the defaults
-    # The cart-pole: three restarts, the one deployed chosen on the validation starts of
-    # seed 7, as SDEC's restarts (3 x the steps): on own seeds 3-6 (validation starts of
-    # seed 8, scored on those of seed 7) one run deploys -752.5 at sigma 1 and -747.8 at
-    # sigma 0, the best of three -737.9 and -724.5 (finding 61, decided by a rule set before
-    # the runs)
+    # The cart-pole stays at one run: three restarts chosen on validation starts do better on
+    # own seeds (-737.9 / -724.5 against -752.5 / -747.8 at sigma 1 / 0) and on the protocol
+    # at sigma 0 (-772.0 against -813.5; at sigma 1 restart 0 wins on every seed, -781.9),
+    # but spend 45k steps where SDEC gets 15k on this system, over the budget the comparison
+    # allows (issue 16); `--restarts 3 --validation-seed 7` trains them (finding 61)
     "dkuc": {
         "pendulum": {"*": {"reset_probability": 0.1, "goal_weighting": 10.0}},
         "quadrotor2d": {"*": {"mpc_horizon": 60}},
-        "cartpole": {"*": _BEST_OF_THREE},
     },
 }
 
