@@ -436,13 +436,14 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
         assert (pendubot.restarts, pendubot.validation_seed) == (3, 7)
         assert pendubot.symmetry and pendubot.critic_fit == "lstsq"
     assert make_config("sac", system="pendubot", sigma=0.5).restarts == 1
-    # and its Nystrom features the reflection symmetry at both, three restarts at sigma 0
-    # only (findings 59 and 60)
+    # and its Nystrom features the reflection symmetry and three restarts at both (findings
+    # 59 and 60)
     for sigma in (0.0, 1.0):
         pendubot_nystrom = make_config("sac", system="pendubot", sigma=sigma, features="nystrom")
         assert pendubot_nystrom.symmetry and pendubot_nystrom.critic_fit == "lstsq"
-        restarts = (3, 7) if sigma == 0.0 else (1, None)
-        assert (pendubot_nystrom.restarts, pendubot_nystrom.validation_seed) == restarts
+        assert (pendubot_nystrom.restarts, pendubot_nystrom.validation_seed) == (3, 7)
+    nystrom_between = make_config("sac", system="pendubot", sigma=0.5, features="nystrom")
+    assert nystrom_between.restarts == 1 and nystrom_between.symmetry
     # DKUC takes none: on the cart-pole they would spend 3 x SDEC's budget (finding 61)
     for system in ("pendulum", "cartpole"):
         for sigma in (0.0, 1.0):

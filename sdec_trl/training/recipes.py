@@ -101,11 +101,12 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
                 "critic_fit_after": 20_000,
                 "symmetry": True,
             },
-            # and at sigma 0 three restarts, as the random features: on own seeds 3-6 (the same
-            # starts, 50k, with the symmetry) one run deploys -5.77, the best of three on
-            # validation starts -5.29 (simulated over the four seeds' triples, the rule set
-            # before seeds 5, 6 ran; finding 60)
+            # and three restarts, as the random features: on own seeds 3-6 (the same starts,
+            # 50k, with the symmetry) one run deploys -5.77 at sigma 0 and -10.61 at sigma 1,
+            # the best of three on validation starts -5.29 and -9.75 (simulated over the four
+            # seeds' triples, each rule set before its last runs; finding 60)
             ("nystrom", 0.0): _BEST_OF_THREE,
+            ("nystrom", 1.0): _BEST_OF_THREE,
         },
         # random features: the actor's loss through 50 steps of the model before the critic
         # (actor_horizon; one second, over which the pole's unstable mode grows 200-fold): an
