@@ -415,6 +415,12 @@ def test_a_recipe_entry_for_one_noise_level_applies_at_that_level_only(monkeypat
     )
     # the drone's look-ahead at sigma 0 was such an entry and is not (findings 48-50)
     assert recipes.make_config("sac", system="quadrotor2d", sigma=0.0).actor_horizon == 1
+    # the cart-pole's actor through 50 model steps: both feature kinds, not the MLP critic
+    # (findings 37 and 62)
+    for features, horizon in (("rff", 50), ("nystrom", 50), ("mlp", 1)):
+        for sigma in (0.0, 1.0):
+            config = recipes.make_config("sac", system="cartpole", sigma=sigma, features=features)
+            assert config.actor_horizon == horizon
 
 
 def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
