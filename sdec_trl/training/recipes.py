@@ -240,7 +240,7 @@ def recipe(
         >>> from sdec_trl.training.recipes import recipe
         >>> recipe("sac", "cartpole", "rff", sigma=0.0)["actor_horizon"]
         50
-        >>> "actor_horizon" in recipe("sac", "cartpole", "nystrom", sigma=0.0)
+        >>> "actor_horizon" in recipe("sac", "cartpole", "mlp", sigma=0.0)
         False
     """
     table = RECIPES.get(algo, {}).get(system, {})
