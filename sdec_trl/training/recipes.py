@@ -104,7 +104,8 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             # and three restarts, as the random features: on own seeds 3-6 (the same starts,
             # 50k, with the symmetry) one run deploys -5.77 at sigma 0 and -10.61 at sigma 1,
             # the best of three on validation starts -5.29 and -9.75 (simulated over the four
-            # seeds' triples, each rule set before its last runs; finding 60)
+            # seeds' triples, each rule set before its last runs); on the protocol -4.93 and
+            # -9.02 against one run's -5.14 and -9.26 (finding 60)
             ("nystrom", 0.0): _BEST_OF_THREE,
             ("nystrom", 1.0): _BEST_OF_THREE,
         },
