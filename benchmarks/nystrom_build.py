@@ -17,7 +17,10 @@ projection), the figure issue 15 item 3 sets, and every time in units of one flo
 ``[n, n] x [n, m + m / 2]`` timed in the same round (the solver's unit of work; the machine's
 speed drifts from day to day, that ratio does not).
 
-    python benchmarks/nystrom_build.py [--threads 2] [--repeats 3] [--exact]
+``--block-sizes 96 192`` adds rows of the Krylov solver with those blocks (the default is
+``max(32, m // 4)``).
+
+    python benchmarks/nystrom_build.py [--threads 2] [--repeats 3] [--exact] [--block-sizes B ...]
 """
 
 from __future__ import annotations
@@ -55,7 +58,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--exact", action="store_true", help="eigenvalue errors against eigh")
+    parser.add_argument("--block-sizes", type=int, nargs="*", default=[], help="Krylov blocks")
     args = parser.parse_args()
+    solvers = dict(SOLVERS)
+    for b in args.block_sizes:
+        solvers[f"krylov, block {b}"] = dict(method="krylov", floor=1e-7, block_size=b)
     torch.set_num_threads(args.threads)
     print(f"# {args.threads} thread(s), torch {torch.__version__}; median seconds of "
           f"{args.repeats} interleaved rounds; resid = max_i |A u_i - l_i u_i| / max(l_m, 1e-7 l_1); "
@@ -68,13 +75,13 @@ def main() -> None:
             x = feats.landmarks.double()
             gram = feats.gram(x, x)
             block = torch.randn(n, m + m // 2, dtype=torch.float64)
-            times = {k: [] for k in SOLVERS}
+            times = {k: [] for k in solvers}
             builds, gemms, out = [], [], {}
             for _ in range(args.repeats):
                 t0 = time.perf_counter()
                 gram @ block
                 gemms.append(time.perf_counter() - t0)
-                for key, options in SOLVERS.items():
+                for key, options in solvers.items():
                     t0 = time.perf_counter()
                     out[key] = top_eigenpairs(gram, m, generator=g_seed(), **options)
                     times[key].append(time.perf_counter() - t0)
@@ -89,7 +96,7 @@ def main() -> None:
         gemm, build = _median(gemms), _median(builds)
         print(f"{name} n = {n}, m = {m}: GEMM {gemm:.2f} s ({2 * n * n * block.shape[1] / gemm / 1e9:.0f} "
               f"GFLOP/s); whole build now {build:.2f} s = {build / gemm:.1f} GEMMs")  # fmt: skip
-        for key in SOLVERS:
+        for key in solvers:
             vals, vecs = out[key]
             err = ""
             if exact is not None:

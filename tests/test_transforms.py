@@ -345,6 +345,31 @@ def test_the_krylov_solver_stays_orthonormal_where_the_krylov_space_is_exhausted
     torch.testing.assert_close(vecs.T @ vecs, torch.eye(40, dtype=torch.float64))
 
 
+def test_the_krylov_checks_residual_estimate_is_the_full_residual():
+    # the block Lanczos relation: the residual of a Ritz pair (theta, Q y) is (I - Q Q^T) A Q_j
+    # y_j, so the cheap check of each width equals the residuals of the Ritz pairs there,
+    # computed here in full from the pairs the solver returns when stopped at that width
+    from sdec_trl.transforms.kernels import _block_krylov
+
+    x = torch.rand(1500, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 4
+    gram = gaussian_kernel(x - 2, x - 2, 1.0)
+    k, block, tol, floor = 100, 25, 1e-3, 1e-7
+    history = []
+    *_, ratio, width = _block_krylov(
+        gram, k, block, 300, tol, floor, torch.Generator().manual_seed(1), history
+    )
+    assert ratio <= tol and width == history[-1][0] and len(history) >= 3
+    estimates = dict(history)
+    assert max(estimates.values()) > 100 * tol  # the early checks fail
+    for w in estimates:
+        vals, vecs, _, at = _block_krylov(
+            gram, k, block, w, tol, floor, torch.Generator().manual_seed(1)
+        )
+        scale = torch.maximum(vals[-1], floor * vals[0])
+        direct = float((gram @ vecs - vecs * vals).norm(dim=0).max() / scale)
+        assert abs(direct - estimates[at]) <= 1e-6 * direct
+
+
 def test_the_iterative_solvers_find_the_leading_eigenvectors_of_a_diagonal_matrix():
     # any set of a diagonal matrix's columns spans an invariant subspace on which the residual
     # test passes exactly: a start from columns of the matrix would return wrong eigenpairs

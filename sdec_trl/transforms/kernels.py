@@ -206,45 +206,73 @@ def _ritz_check(basis: Tensor, image: Tensor, k: int, floor: float, residual: bo
     return vals, ritz, ratio
 
 
-def _orthonormal_complement(block: Tensor, basis: Tensor) -> Tensor:
+def _orthonormal_complement(block: Tensor, basis: Tensor, projected: bool = False) -> Tensor:
     """An orthonormal basis of ``block``'s columns with ``basis``'s span projected out (the
     projection and QR done twice, so columns that were numerically in the span, where the
-    Krylov space is exhausted, still come out orthogonal to it)."""
-    for _ in range(2):
-        block = block - basis @ (basis.transpose(-1, -2) @ block)
+    Krylov space is exhausted, still come out orthogonal to it); ``projected=True`` says the
+    first projection is already done."""
+    for i in range(2):
+        if i or not projected:
+            block = block - basis @ (basis.transpose(-1, -2) @ block)
         block = torch.linalg.qr(block).Q
     return block
 
 
-def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator):
+def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator, history=None):
     """Checked block Lanczos with full re-orthogonalisation, started from ``A Omega``
     (``block_size <= max_width <= n``, ``k <= max_width``).
 
     Returns ``(eigenvalues, eigenvectors, ratio, width)``: the top ``k`` Ritz pairs of the
     Krylov space ``span(A Omega, A^2 Omega, ...)`` at the first width whose largest residual
-    ratio is within ``tol`` (or the last width tried, with ``ratio > tol``)."""
+    ratio is within ``tol`` (or the last width tried, with ``ratio > tol``).
+
+    The checks before the last are cheap: with ``Q = [Q_0, ..., Q_j]`` orthonormal and each
+    ``A Q_i`` (``i < j``) inside the span of ``Q_0, ..., Q_{i+1}`` (that is how the blocks are
+    made), a Ritz pair ``(theta, Q y)`` of ``T = Q^T A Q`` has the residual ``A Q y - theta Q y
+    = (I - Q Q^T) A Q_j y_j``, with ``y_j`` the last block's rows of ``y`` (the block Lanczos
+    relation): the projection ``(I - Q Q^T) A Q_j`` is the next block's first step anyway, so
+    a check costs one ``[n, b] x [b, k]`` product and the small eigenproblem, and ``T`` grows
+    by the projection's coefficients ``Q^T A Q_j``. Where that estimate passes (or the space
+    is as wide as allowed), the residuals are computed in full from the stored products, and
+    that full figure is the one returned. ``history``, a list, gets ``(width, estimate)`` of
+    every check."""
     n = matrix.shape[-1]
     sketch = torch.randn(
         n, block_size, generator=generator, dtype=matrix.dtype, device=matrix.device
     )
     blocks = [torch.linalg.qr(matrix @ sketch).Q]
     images: list[Tensor] = []
+    small = matrix.new_zeros(max_width, max_width)  # T = Q^T A Q, grown block by block
     previous = math.inf
     while True:
         images.append(matrix @ blocks[-1])  # A Q_j: the check's and the next block's product
         basis = torch.cat(blocks, dim=1)
-        width = basis.shape[1]
+        width, last = basis.shape[1], blocks[-1].shape[1]
+        coefficients = basis.transpose(-1, -2) @ images[-1]  # Q^T A Q_j
+        small[:width, width - last : width] = coefficients
+        small[width - last : width, :width] = coefficients.transpose(-1, -2)
+        outside = images[-1] - basis @ coefficients  # (I - Q Q^T) A Q_j: the next block's start
         step = min(block_size, max_width - width)
         if width >= k + block_size // 2 or step <= 0:
-            vals, ritz, ratio = _ritz_check(basis, torch.cat(images, dim=1), k, floor)
+            t = small[:width, :width]
+            vals, vecs = torch.linalg.eigh(0.5 * (t + t.transpose(-1, -2)))
+            vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+            scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
+            ratio = float((outside @ vecs[width - last :]).norm(dim=0).max() / scale)
+            if history is not None:
+                history.append((width, ratio))
             if ratio <= tol or step <= 0:
-                return vals, ritz, ratio, width
+                ritz = basis @ vecs
+                full = torch.cat(images, dim=1) @ vecs - ritz * vals
+                ratio = float(full.norm(dim=0).max() / scale)
+                if ratio <= tol or step <= 0:
+                    return vals, ritz, ratio, width
             rate = ratio / previous
             left = -(-(max_width - width) // block_size)
             if rate >= 1.0 or ratio * rate**left > tol:
-                return vals, ritz, ratio, width  # the contraction per block cannot reach tol
+                return vals, basis @ vecs, ratio, width  # the contraction cannot reach tol
             previous = ratio
-        blocks.append(_orthonormal_complement(images[-1][:, :step], basis))
+        blocks.append(_orthonormal_complement(outside[:, :step], basis, projected=True))
 
 
 def top_eigenpairs(
@@ -278,11 +306,13 @@ def top_eigenpairs(
       randomized block Krylov method, Musco and Musco 2015): each step costs one product
       ``[n, n] x [n, block_size]`` and widens the space by ``block_size`` columns, and the
       Ritz pairs of the whole space ``span(A Omega, ..., A^q Omega)`` are checked from the
-      products already made once the width reaches ``k + block_size / 2``. At equal work it
-      converges much faster than subspace iteration, which keeps only the last power: on the
-      pendulum's 8,192-landmark box (``m = 512``) it passes the test at width 768, about two
-      products of ``[n, n] x [n, 768]`` where subspace iteration needs three and more
-      (benchmarks/RESULTS.md, issue 15 item 3).
+      products already made once the width reaches ``k + block_size / 2`` (by the block
+      Lanczos relation each check costs the small eigenproblem and one ``[n, block_size] x
+      [block_size, k]`` product; the residuals are computed in full once that passes). At
+      equal work it converges much faster than subspace iteration, which keeps only the last
+      power: on the pendulum's 8,192-landmark box (``m = 512``) it passes the test at width
+      768, about two products of ``[n, n] x [n, 768]`` where subspace iteration needs three
+      and more (benchmarks/RESULTS.md, issue 15 item 3).
     - ``"randomized"``: randomized subspace iteration (Halko, Martinsson and Tropp 2011,
       Alg. 4.4 + 5.3), ``O(n^2 (k + p))`` per pass, checked after each pass; with an integer
       ``power_iterations`` it runs that many passes, unchecked.
