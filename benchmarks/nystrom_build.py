@@ -18,7 +18,7 @@ projection), the figure issue 15 item 3 sets, and every time in units of one flo
 speed drifts from day to day, that ratio does not).
 
 ``--block-sizes 96 192`` adds rows of the Krylov solver with those blocks (the default is
-``max(32, m // 4)``).
+``max(32, 3 m // 16)``).
 
     python benchmarks/nystrom_build.py [--threads 2] [--repeats 3] [--exact] [--block-sizes B ...]
 """

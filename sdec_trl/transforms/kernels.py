@@ -240,31 +240,32 @@ def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator, histo
     sketch = torch.randn(
         n, block_size, generator=generator, dtype=matrix.dtype, device=matrix.device
     )
-    blocks = [torch.linalg.qr(matrix @ sketch).Q]
-    images: list[Tensor] = []
+    # Q = [Q_0, ..., Q_j] and A Q, written block by block into buffers of max_width columns
+    basis_all, images_all = matrix.new_empty(n, max_width), matrix.new_empty(n, max_width)
+    basis_all[:, :block_size] = torch.linalg.qr(matrix @ sketch).Q
     small = matrix.new_zeros(max_width, max_width)  # T = Q^T A Q, grown block by block
+    width = last = block_size
     previous = math.inf
     while True:
-        images.append(matrix @ blocks[-1])  # A Q_j: the check's and the next block's product
-        basis = torch.cat(blocks, dim=1)
-        width, last = basis.shape[1], blocks[-1].shape[1]
-        coefficients = basis.transpose(-1, -2) @ images[-1]  # Q^T A Q_j
-        small[:width, width - last : width] = coefficients
-        small[width - last : width, :width] = coefficients.transpose(-1, -2)
-        outside = images[-1] - basis @ coefficients  # (I - Q Q^T) A Q_j: the next block's start
+        basis, images = basis_all[:, :width], images_all[:, :width]
+        block = slice(width - last, width)
+        images[:, block] = matrix @ basis[:, block]  # A Q_j: the check's and the next block's
+        coefficients = basis.transpose(-1, -2) @ images[:, block]  # Q^T A Q_j
+        small[:width, block] = coefficients
+        small[block, :width] = coefficients.transpose(-1, -2)
+        outside = images[:, block] - basis @ coefficients  # (I - Q Q^T) A Q_j: the next start
         step = min(block_size, max_width - width)
         if width >= k + block_size // 2 or step <= 0:
             t = small[:width, :width]
             vals, vecs = torch.linalg.eigh(0.5 * (t + t.transpose(-1, -2)))
             vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
             scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
-            ratio = float((outside @ vecs[width - last :]).norm(dim=0).max() / scale)
+            ratio = float((outside @ vecs[block]).norm(dim=0).max() / scale)
             if history is not None:
                 history.append((width, ratio))
             if ratio <= tol or step <= 0:
                 ritz = basis @ vecs
-                full = torch.cat(images, dim=1) @ vecs - ritz * vals
-                ratio = float(full.norm(dim=0).max() / scale)
+                ratio = float((images @ vecs - ritz * vals).norm(dim=0).max() / scale)
                 if ratio <= tol or step <= 0:
                     return vals, ritz, ratio, width
             rate = ratio / previous
@@ -272,7 +273,10 @@ def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator, histo
             if rate >= 1.0 or ratio * rate**left > tol:
                 return vals, basis @ vecs, ratio, width  # the contraction cannot reach tol
             previous = ratio
-        blocks.append(_orthonormal_complement(outside[:, :step], basis, projected=True))
+        basis_all[:, width : width + step] = _orthonormal_complement(
+            outside[:, :step], basis, projected=True
+        )
+        width, last = width + step, step
 
 
 def top_eigenpairs(
@@ -336,7 +340,8 @@ def top_eigenpairs(
         floor: ``lambda_k`` counts as at least ``floor * lambda_1`` in the residual test
             (iterative solvers); 0 by default.
         max_power_iterations: passes the residual test may take (randomized only).
-        block_size: columns added per Krylov step (default ``max(32, k // 4)``; krylov only).
+        block_size: columns added per Krylov step (default ``max(32, 3 k // 16)``, the fastest
+            of those measured on two machines; krylov only).
         max_width: the widest Krylov space tried (default ``min(n, 3 k)``; krylov only).
         generator: the random generator of the sketch (iterative solvers).
 
@@ -377,7 +382,7 @@ def top_eigenpairs(
         return _exact_eigenpairs(matrix, k)
     if method == "krylov":
         widest = min(n, 3 * k if max_width is None else max_width)
-        block = min(widest, max(32, k // 4) if block_size is None else block_size)
+        block = min(widest, max(32, 3 * k // 16) if block_size is None else block_size)
         vals, ritz, ratio, width = _block_krylov(matrix, k, block, widest, tol, floor, generator)
         if ratio <= tol:
             return vals, ritz
