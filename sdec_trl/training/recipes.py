@@ -120,8 +120,8 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
         # (benchmarks/first_compile.py --horizons)
         # Nystrom: the same (session 41, the rule set before its runs): on own seeds 3, 4
         # (sigma 0, 15k, eval seed 7, validation seed 8) chosen -678.6 / -679.3 against the
-        # one-step actor's -723.4 / -711.1, last -735.1 / -744.3 against -878.7 / -902.9
-        # (finding 62)
+        # one-step actor's -723.4 / -711.1, last -735.1 / -744.3 against -878.7 / -902.9; on
+        # the protocol -764.7 / -749.9 (sigma 0 / 1) against -834.8 / -863.1 (finding 62)
         "cartpole": {"rff": {"actor_horizon": 50}, "nystrom": {"actor_horizon": 50}},
         # random features and Nystrom: a regularising cost in the training reward (300 times
         # the LQR's extra weights: velocities, attitude, rate, thrust about the hover) and the
