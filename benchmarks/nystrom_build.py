@@ -18,7 +18,8 @@ projection), the figure issue 15 item 3 sets, and every time in units of one flo
 speed drifts from day to day, that ratio does not).
 
 ``--block-sizes 96 192`` adds rows of the Krylov solver with those blocks (the default is
-``max(32, 3 m // 16)``).
+``max(32, 3 m // 16)``). Each case also times one block's product ``[n, n] x [n, b]`` in the
+two orientations (``A @ Q`` and the solver's ``(Q^T A^T)^T``).
 
     python benchmarks/nystrom_build.py [--threads 2] [--repeats 3] [--exact] [--block-sizes B ...]
 """
@@ -33,7 +34,7 @@ import torch
 
 from sdec_trl import make_system
 from sdec_trl.transforms import NystromFeatures
-from sdec_trl.transforms.kernels import top_eigenpairs
+from sdec_trl.transforms.kernels import _times, top_eigenpairs
 
 CASES = [("pendulum", 8192, 512), ("pendulum", 8192, 2048), ("quadrotor2d", 4096, 512)]
 SOLVERS = {
@@ -75,12 +76,18 @@ def main() -> None:
             x = feats.landmarks.double()
             gram = feats.gram(x, x)
             block = torch.randn(n, m + m // 2, dtype=torch.float64)
+            narrow = torch.randn(n, max(32, 3 * m // 16), dtype=torch.float64)  # a Krylov block
+            skinny = {"A @ Q": [], "(Q^T A^T)^T": []}
             times = {k: [] for k in solvers}
             builds, gemms, out = [], [], {}
             for _ in range(args.repeats):
                 t0 = time.perf_counter()
                 gram @ block
                 gemms.append(time.perf_counter() - t0)
+                for key, product in (("A @ Q", torch.matmul), ("(Q^T A^T)^T", _times)):
+                    t0 = time.perf_counter()
+                    product(gram, narrow)
+                    skinny[key].append(time.perf_counter() - t0)
                 for key, options in solvers.items():
                     t0 = time.perf_counter()
                     out[key] = top_eigenpairs(gram, m, generator=g_seed(), **options)
@@ -96,6 +103,9 @@ def main() -> None:
         gemm, build = _median(gemms), _median(builds)
         print(f"{name} n = {n}, m = {m}: GEMM {gemm:.2f} s ({2 * n * n * block.shape[1] / gemm / 1e9:.0f} "
               f"GFLOP/s); whole build now {build:.2f} s = {build / gemm:.1f} GEMMs")  # fmt: skip
+        flops = 2 * n * n * narrow.shape[1]
+        print(f"  one Krylov block's product, [n, n] x [n, {narrow.shape[1]}]: " + ", ".join(
+            f"{key} {flops / _median(t) / 1e9:.0f} GFLOP/s" for key, t in skinny.items()))  # fmt: skip
         for key in solvers:
             vals, vecs = out[key]
             err = ""

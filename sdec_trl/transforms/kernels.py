@@ -218,6 +218,15 @@ def _orthonormal_complement(block: Tensor, basis: Tensor, projected: bool = Fals
     return block
 
 
+def _times(matrix: Tensor, block: Tensor) -> Tensor:
+    """``matrix @ block`` for a tall, narrow ``block``, computed as ``(block^T matrix^T)^T``:
+    the same product, which MKL on two cores runs at the speed of a wide product in this
+    orientation (``[8192, 8192] x [8192, 96]`` float64: 84 GFLOP/s against 71, with 128
+    columns 83 against 50; benchmarks/RESULTS.md, issue 15 item 3)."""
+    rows = block.transpose(-1, -2).contiguous()
+    return (rows @ matrix.transpose(-1, -2)).transpose(-1, -2)
+
+
 def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator, history=None):
     """Checked block Lanczos with full re-orthogonalisation, started from ``A Omega``
     (``block_size <= max_width <= n``, ``k <= max_width``).
@@ -242,14 +251,14 @@ def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator, histo
     )
     # Q = [Q_0, ..., Q_j] and A Q, written block by block into buffers of max_width columns
     basis_all, images_all = matrix.new_empty(n, max_width), matrix.new_empty(n, max_width)
-    basis_all[:, :block_size] = torch.linalg.qr(matrix @ sketch).Q
+    basis_all[:, :block_size] = torch.linalg.qr(_times(matrix, sketch)).Q
     small = matrix.new_zeros(max_width, max_width)  # T = Q^T A Q, grown block by block
     width = last = block_size
     previous = math.inf
     while True:
         basis, images = basis_all[:, :width], images_all[:, :width]
         block = slice(width - last, width)
-        images[:, block] = matrix @ basis[:, block]  # A Q_j: the check's and the next block's
+        images[:, block] = _times(matrix, basis[:, block])  # A Q_j: the check's and the next's
         coefficients = basis.transpose(-1, -2) @ images[:, block]  # Q^T A Q_j
         small[:width, block] = coefficients
         small[block, :width] = coefficients.transpose(-1, -2)
