@@ -191,31 +191,40 @@ def _exact_eigenpairs(matrix: Tensor, k: int) -> tuple[Tensor, Tensor]:
     return vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
 
 
+def _small_eigenpairs(small: Tensor, k: int, floor: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The top ``k`` eigenpairs of the (symmetrised) projected matrix ``Q^T A Q`` and the
+    residual test's scale ``max(lambda_k, floor lambda_1)``."""
+    vals, vecs = torch.linalg.eigh(0.5 * (small + small.transpose(-1, -2)))
+    vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+    scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
+    return vals, vecs, scale
+
+
+def _residual_ratio(image: Tensor, ritz: Tensor, vecs: Tensor, vals: Tensor, scale) -> float:
+    """The largest Ritz residual ``|A u_i - lambda_i u_i|`` over ``scale``, with ``image = A Q``
+    and ``ritz = Q vecs``."""
+    return float((image @ vecs - ritz * vals).norm(dim=0).max() / scale)
+
+
 def _ritz_check(basis: Tensor, image: Tensor, k: int, floor: float, residual: bool = True):
     """Rayleigh-Ritz on an orthonormal ``basis`` with ``image = A basis``: the top ``k`` Ritz
     pairs and their largest residual ``|A u_i - lambda_i u_i|`` over ``max(lambda_k, floor
     lambda_1)`` (``None`` with ``residual=False``)."""
-    small = basis.transpose(-1, -2) @ image
-    vals, vecs = torch.linalg.eigh(0.5 * (small + small.transpose(-1, -2)))
-    vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
+    vals, vecs, scale = _small_eigenpairs(basis.transpose(-1, -2) @ image, k, floor)
     ritz = basis @ vecs
     if not residual:
         return vals, ritz, None
-    scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
-    ratio = float((image @ vecs - ritz * vals).norm(dim=0).max() / scale)
-    return vals, ritz, ratio
+    return vals, ritz, _residual_ratio(image, ritz, vecs, vals, scale)
 
 
-def _orthonormal_complement(block: Tensor, basis: Tensor, projected: bool = False) -> Tensor:
-    """An orthonormal basis of ``block``'s columns with ``basis``'s span projected out (the
-    projection and QR done twice, so columns that were numerically in the span, where the
-    Krylov space is exhausted, still come out orthogonal to it); ``projected=True`` says the
-    first projection is already done."""
-    for i in range(2):
-        if i or not projected:
-            block = block - basis @ (basis.transpose(-1, -2) @ block)
-        block = torch.linalg.qr(block).Q
-    return block
+def _orthonormal_complement(projected: Tensor, basis: Tensor) -> Tensor:
+    """An orthonormal basis of the columns of ``projected`` (a block with ``basis``'s span
+    already projected out once), with that span projected out again after a QR, and a second
+    QR (so columns that were numerically in the span, where the Krylov space is exhausted,
+    still come out orthogonal to it)."""
+    block = torch.linalg.qr(projected).Q
+    block = block - basis @ (basis.transpose(-1, -2) @ block)
+    return torch.linalg.qr(block).Q
 
 
 def _times(matrix: Tensor, block: Tensor) -> Tensor:
@@ -265,16 +274,13 @@ def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator, histo
         outside = images[:, block] - basis @ coefficients  # (I - Q Q^T) A Q_j: the next start
         step = min(block_size, max_width - width)
         if width >= k + block_size // 2 or step <= 0:
-            t = small[:width, :width]
-            vals, vecs = torch.linalg.eigh(0.5 * (t + t.transpose(-1, -2)))
-            vals, vecs = vals.flip(-1)[:k], vecs.flip(-1)[:, :k]
-            scale = torch.maximum(vals[-1], floor * vals[0]).clamp_min(torch.finfo(vals.dtype).tiny)
+            vals, vecs, scale = _small_eigenpairs(small[:width, :width], k, floor)
             ratio = float((outside @ vecs[block]).norm(dim=0).max() / scale)
             if history is not None:
                 history.append((width, ratio))
             if ratio <= tol or step <= 0:
                 ritz = basis @ vecs
-                ratio = float((images @ vecs - ritz * vals).norm(dim=0).max() / scale)
+                ratio = _residual_ratio(images, ritz, vecs, vals, scale)
                 if ratio <= tol or step <= 0:
                     return vals, ritz, ratio, width
             rate = ratio / previous
@@ -282,9 +288,7 @@ def _block_krylov(matrix, k, block_size, max_width, tol, floor, generator, histo
             if rate >= 1.0 or ratio * rate**left > tol:
                 return vals, basis @ vecs, ratio, width  # the contraction cannot reach tol
             previous = ratio
-        basis_all[:, width : width + step] = _orthonormal_complement(
-            outside[:, :step], basis, projected=True
-        )
+        basis_all[:, width : width + step] = _orthonormal_complement(outside[:, :step], basis)
         width, last = width + step, step
 
 
