@@ -18,6 +18,7 @@ from sdec_trl.training import (
     TrainingDivergedError,
     read_scalar,
 )
+from sdec_trl.transforms import NystromFeatures
 
 
 def tiny(**over):
@@ -82,14 +83,17 @@ def _uniform_policy(system):
         ("mlp", {}),
         ("rff", {"critic_fit": "lstsq"}),
         ("rff", {"value_prior": True}),
+        ("nystrom", {"landmark_source": "warmup", "total_steps": 600}),
     ],
-    ids=["rff", "nystrom", "mlp", "rff-lstsq", "rff-value-prior"],
+    ids=["rff", "nystrom", "mlp", "rff-lstsq", "rff-value-prior", "nystrom-warmup-landmarks"],
 )
 def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, features, options):
     full = SACTrainer(tiny(features=features, **options), tmp_path / "full", progress=False)
     full.train()
     half = SACTrainer(
-        tiny(features=features, total_steps=400, **options), tmp_path / "half", progress=False
+        tiny(features=features, **{**options, "total_steps": 400}),
+        tmp_path / "half",
+        progress=False,
     )
     half.train()
     resumed = SACTrainer(
@@ -466,6 +470,59 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
     trainer.close()
     with pytest.raises(ValueError, match="SACTrainer trains one run"):
         SACTrainer(config, tmp_path / "other", progress=False)
+
+
+@pytest.mark.parametrize("symmetry", [False, True], ids=["plain", "symmetry"])
+def test_landmarks_from_the_warmup_are_its_points_and_every_copy_of_them(tmp_path, symmetry):
+    cfg = tiny(
+        system="cartpole", features="nystrom", landmark_source="warmup", symmetry=symmetry,
+        total_steps=300, eval_every=10_000,
+    )  # fmt: skip
+    trainer = SACTrainer(cfg, tmp_path / "run", progress=False)
+    features = trainer.critic.module.features
+    nystrom = features.inner if symmetry else features
+    box = nystrom.landmarks.clone()
+    seen = []
+    step = trainer._step  # the first update already sees the drawn landmarks
+    trainer._step = lambda *a, **k: (seen.append(nystrom.landmarks.clone()), step(*a, **k))[1]
+    trainer.train()
+    assert trainer.num_updates > 0 and not trainer._landmarks_pending
+    torch.testing.assert_close(seen[0], nystrom.landmarks, rtol=0, atol=0)
+    assert not torch.equal(box, nystrom.landmarks)
+    # each landmark is the point obs(f(s, a)) of a warm-up frame (or its reflection)
+    warm = trainer.replay_buffer[: cfg.warmup_frames]
+    z = features.next_point(warm.get("state"), warm.get("action"))
+    pool = torch.cat([z, z * features.signs]) if symmetry else z
+    gap = torch.cdist(nystrom.landmarks, pool, compute_mode="donot_use_mm_for_euclid_dist")
+    assert float(gap.min(1)[0].max()) == 0.0
+    rebuilt = NystromFeatures(
+        make_system("cartpole"), 32, landmarks=nystrom.landmarks, seed=cfg.seed + 1
+    )
+    torch.testing.assert_close(nystrom.projection, rebuilt.projection, rtol=0, atol=0)
+    # the loss's copies (critic and target parameters, what a checkpoint stores) agree
+    key = ("module", "features", *(("inner",) if symmetry else ()), "landmarks")
+    for stack in (trainer.loss.qvalue_network_params, trainer.loss.target_qvalue_network_params):
+        for copy in stack.get(key):
+            torch.testing.assert_close(copy, nystrom.landmarks, rtol=0, atol=0)
+    # they cover the visited points better than the observation box's landmarks
+    late = trainer.replay_buffer[cfg.warmup_frames :]
+    drawn = features.coverage(late.get("state"), late.get("action"))["kernel_captured"]
+    nystrom.set_landmarks(box)
+    assert drawn > features.coverage(late.get("state"), late.get("action"))["kernel_captured"]
+
+
+def test_landmarks_from_the_warmup_are_refused_where_they_cannot_be_drawn():
+    with pytest.raises(ValueError, match="needs features='nystrom', got 'rff'"):
+        SACConfig(features="rff", landmark_source="warmup")
+    with pytest.raises(ValueError, match="landmark_source must be 'box' or 'warmup'"):
+        SACConfig(features="nystrom", landmark_source="buffer")
+    with pytest.raises(ValueError, match="give one or the other"):
+        SACConfig(
+            system="pendulum", features="nystrom", landmark_source="warmup",
+            landmark_low=(-1.0, -1.0, -8.0), landmark_high=(1.0, 1.0, 8.0),
+        )  # fmt: skip
+    with pytest.raises(ValueError, match="raise warmup_steps to at least 512"):
+        SACConfig(features="nystrom", num_features=512, warmup_steps=300, landmark_source="warmup")
 
 
 def test_the_drones_nystrom_recipe_draws_landmarks_that_cover_the_hover():

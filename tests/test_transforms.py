@@ -238,6 +238,27 @@ def test_nystrom_coverage_box_is_the_box_the_landmarks_were_drawn_from():
     torch.testing.assert_close(given.coverage_box()[1], nys.landmarks.amax(0))
 
 
+def test_nystrom_set_landmarks_rebuilds_in_place_as_a_construction_on_them_would():
+    system = make_system("cartpole")
+    nys = NystromFeatures(system, 24, num_landmarks=40, seed=3, dtype=torch.float64)
+    buffers = (nys.landmarks, nys.eigenvalues, nys.projection)
+    points = torch.randn(40, 5, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    nys.set_landmarks(points)
+    assert all(a is b for a, b in zip(buffers, (nys.landmarks, nys.eigenvalues, nys.projection)))
+    built = NystromFeatures(system, 24, landmarks=points, seed=3, dtype=torch.float64)
+    for name in ("landmarks", "eigenvalues", "projection"):
+        torch.testing.assert_close(getattr(nys, name), getattr(built, name), rtol=0, atol=0)
+    # the features now reproduce the kernel on the new landmarks (m < n: the top-24 part)
+    z = points[:8]
+    torch.testing.assert_close(nys.feature_map(z), built.feature_map(z), rtol=0, atol=0)
+    assert nys.landmark_distribution == "given"
+    torch.testing.assert_close(nys.coverage_box()[1], points.amax(0))
+    with pytest.raises(ValueError, match=r"shape \(num_landmarks, obs_dim\) = \(40, 5\)"):
+        nys.set_landmarks(points[:39])
+    with pytest.raises(ValueError, match="landmarks must be finite"):
+        nys.set_landmarks(torch.full((40, 5), float("nan")))
+
+
 @pytest.mark.parametrize("alpha", [0.0, 0.4])
 def test_nystrom_coverage_reports_the_share_of_the_kernel_its_features_reproduce(alpha):
     system = plane_system()  # landmarks in [-1, 1]^2

@@ -45,7 +45,8 @@ def make_features(config, system, num_features: int | None = None):
         )
     for w in caught:
         warnings.warn(str(w.message), w.category, stacklevel=2)
-    _check_landmark_coverage(features, system, config.seed)
+    if getattr(config, "landmark_source", "box") == "box":  # "warmup" redraws them later
+        _check_landmark_coverage(features, system, config.seed)
     return features
 
 

@@ -394,6 +394,18 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             network twice per input (an update about 1.2-1.4 times slower). Spectral critics only;
             the random-feature recipes of the pendubot and the drone use it (benchmarks/RESULTS.md,
             findings 36 and 40).
+        landmark_source: where the Nystrom landmarks come from: ``"box"`` (the default, the
+            authors' choice: uniform in ``landmark_low`` / ``landmark_high`` or the system's
+            observation box, drawn before training) or ``"warmup"``: at the end of the warm-up,
+            before the first update, ``num_landmarks`` of the warm-up frames' points
+            ``obs(f(s, a))`` drawn without replacement (the data's own distribution as the
+            paper's ``mu_nys``; :meth:`~sdec_trl.transforms.NystromFeatures.set_landmarks`).
+            The box's landmarks cover the visited states poorly where the observation box is
+            large and mostly unvisited, or where observations lie on a curve (an angle's cos and
+            sin on the circle): on the cart-pole 47 % of the kernel at visited points against
+            82-88 % from its warm-up frames (benchmarks/RESULTS.md, finding 63). Needs
+            ``features="nystrom"``, no landmark box and at least ``num_landmarks`` warm-up
+            frames.
         actor_horizon: ``H``: the actor's loss runs the policy ``H - 1`` steps through the
             system's known model (its dynamics, noise, reward and failures) before the critic,
             ``sum_t gamma^t (alpha log pi - c r) + gamma^(H-1) (alpha log pi - Q)``, and
@@ -466,6 +478,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
     start_low: tuple[float, ...] | None = None
     start_high: tuple[float, ...] | None = None
     symmetry: bool = False
+    landmark_source: str = "box"
     actor_horizon: int = 1
     alpha_init: float = 0.1
     target_entropy: float | None = None
@@ -488,6 +501,7 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
                 "independent_heads needs features='rff' (independent draws per head); Nystrom "
                 f"features of one Gram matrix are not independent, got {self.features!r}."
             )
+        self._check_landmark_source()
         check_nonnegative("critic_ridge", self.critic_ridge)
         if self.value_prior_floor is not None:
             if not self.value_prior:
@@ -561,6 +575,32 @@ class SACConfig(FeatureConfig, CollectionRounds, TrainConfig):
             check_real("target_entropy", self.target_entropy)
         check_int("warmup_steps", self.warmup_steps, 0)
         self._check_some_update_runs()
+
+    def _check_landmark_source(self) -> None:
+        if self.landmark_source not in ("box", "warmup"):
+            raise ValueError(
+                f"landmark_source must be 'box' or 'warmup', got {self.landmark_source!r}."
+            )
+        if self.landmark_source != "warmup":
+            return
+        if self.features != "nystrom":
+            raise ValueError(
+                "landmark_source='warmup' draws Nystrom landmarks from the warm-up frames: it "
+                f"needs features='nystrom', got {self.features!r}."
+            )
+        if self.landmark_low is not None:
+            raise ValueError(
+                "landmark_source='warmup' draws the landmarks from the warm-up frames; "
+                "landmark_low / landmark_high give a box to draw them from: give one or the other."
+            )
+        needed = self.num_landmarks or self.num_features
+        if self.warmup_frames < needed:
+            raise ValueError(
+                f"landmark_source='warmup' draws {needed} landmarks (num_landmarks) from the "
+                f"warm-up frames, but the warm-up has {self.warmup_frames} (warmup_steps "
+                f"{self.warmup_steps} rounded up to whole rounds): raise warmup_steps to at "
+                f"least {needed} or lower num_landmarks."
+            )
 
     def _check_start_box(self) -> None:
         check_real("start_probability", self.start_probability, low=0.0, high=1.0)

@@ -212,6 +212,9 @@ class SACTrainer(RoundsTrainer):
         self.averaged_actor = None
         if cfg.actor_average:
             self.averaged_actor = copy.deepcopy(self.actor).requires_grad_(False)
+        # landmark_source="warmup": the Nystrom landmarks are redrawn from the warm-up frames
+        # at the end of the warm-up (_landmarks_from_warmup), before the first update
+        self._landmarks_pending = cfg.landmark_source == "warmup"
         # loss, gradients, Adam and the Polyak update in one (compiled) function
         self._step = FusedUpdate(
             self.loss,
@@ -310,6 +313,8 @@ class SACTrainer(RoundsTrainer):
         groups[1]["lr"] = 0.0 if fitting else factor * cfg.critic_lr
         groups[2]["lr"] = factor * cfg.alpha_lr
         self.replay_buffer.extend(batch.reshape(-1))
+        if self._landmarks_pending and self.frames >= self.warmup_frames:
+            self._landmarks_from_warmup()
         if cfg.training_cost_final is not None:
             self._anneal_training_cost()
         if self.frames <= self.warmup_frames or len(self.replay_buffer) < cfg.batch_size:
@@ -353,6 +358,46 @@ class SACTrainer(RoundsTrainer):
             coverage = self.critic.module.features.coverage(last.get("state"), last.get("action"))
             metrics.update({f"diag/{k}": v for k, v in coverage.items()})
         return metrics
+
+    @torch.no_grad()
+    def _landmarks_from_warmup(self) -> None:
+        """``landmark_source="warmup"``: ``num_landmarks`` points ``obs(f(s, a))`` of the
+        replay buffer (the warm-up frames: this runs once, when the warm-up ends) drawn without
+        replacement, with their reflections in the pool under ``symmetry`` (the symmetrized
+        features evaluate the landmarks' kernel at ``z`` and ``D z``), become the Nystrom
+        landmarks (:meth:`~sdec_trl.transforms.NystromFeatures.set_landmarks`); the loss's
+        copies of the feature buffers (its critic and target parameters) are overwritten
+        with them."""
+        features = self.critic.module.features
+        nystrom = getattr(features, "inner", features)
+        rows = self.replay_buffer[: len(self.replay_buffer)]
+        z = features.next_point(rows.get("state"), rows.get("action"))
+        if nystrom is not features:
+            z = torch.cat([z, z * features.signs.to(z.dtype)])
+        gen = torch.Generator().manual_seed(self.config.seed + 5)
+        pick = torch.randperm(z.shape[0], generator=gen)[: nystrom.num_landmarks]
+        nystrom.set_landmarks(nystrom._kernel_argument(z[pick].double()))
+        self._sync_feature_buffers(to_loss=True)
+        self._landmarks_pending = False
+
+    @torch.no_grad()
+    def _sync_feature_buffers(self, to_loss: bool) -> None:
+        """Copies the critic's feature buffers into the loss's stacked copies of them (the
+        critic's and the target's parameters, which a checkpoint stores), or (``to_loss=False``,
+        after a checkpoint is loaded) the first copy back into the buffers the critic
+        computes with."""
+        loss = self.loss
+        stacks = (loss.qvalue_network_params, loss.target_qvalue_network_params)
+        for name, buffer in self.critic.module.named_buffers():
+            if not name.startswith("features."):
+                continue
+            key = ("module", *name.split("."))
+            if to_loss:
+                for stack in stacks:
+                    copy = stack.get(key)
+                    copy.copy_(buffer.expand_as(copy))
+            else:
+                buffer.copy_(stacks[0].get(key)[0])
 
     def _recent_frames(self):
         """``critic_fit_samples`` draws, with replacement, from the last ``critic_window``
@@ -410,6 +455,7 @@ class SACTrainer(RoundsTrainer):
             "optimizer": self.optimizer.state_dict(),
             "target_updater": self.target_updater.state_dict(),
             "replay_buffer": replay_buffer_state(self.replay_buffer),
+            "landmarks_pending": self._landmarks_pending,
             **self.collection_state_dict(),
             **({} if self.starts is None else {"starts_rng": self.starts.generator.get_state()}),
             **(
@@ -438,6 +484,11 @@ class SACTrainer(RoundsTrainer):
 
     def load_algo_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
+        if self.config.features != "mlp":
+            # the critic computes with its own feature buffers; the state holds the loss's
+            # copies (landmark_source="warmup" redraws the Nystrom landmarks during a run)
+            self._sync_feature_buffers(to_loss=False)
+        self._landmarks_pending = state.get("landmarks_pending", False)
         self.optimizer.load_state_dict(state["optimizer"])
         self.target_updater.load_state_dict(state["target_updater"])
         load_replay_buffer_state(self.replay_buffer, state["replay_buffer"])

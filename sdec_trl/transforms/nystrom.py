@@ -136,25 +136,75 @@ class NystromFeatures(SpectralFeatures):
         check_real("eigenvalue_floor", eigenvalue_floor, low=0.0, high=1.0, high_open=True)
         self.num_landmarks = n
         self.landmark_distribution = "given" if landmarks is not None else landmark_distribution
+        self.eigensolver = eigensolver
+        self.eigenvalue_floor = float(eigenvalue_floor)
+        x, eigvals, projection = self._build(x, gen)
+        self.register_buffer("landmarks", x.to(dtype))
+        self.register_buffer("eigenvalues", eigvals)
+        self.register_buffer("projection", projection.to(dtype))
+
+    def _build(self, x: torch.Tensor, gen: torch.Generator, stacklevel: int = 3):
+        """``(landmarks, eigenvalues, projection)`` of landmarks ``x`` (float64): the top
+        ``m`` eigenpairs of their Gram matrix, floored (with a warning), and
+        ``U Lambda^{-1/2}``."""
         gram = self.gram(x, x)
         eigvals, eigvecs = top_eigenpairs(
-            gram, num_features, method=eigensolver, floor=eigenvalue_floor, generator=gen
-        )
-        floor = eigenvalue_floor * float(eigvals[0])
+            gram, self.num_features, method=self.eigensolver, floor=self.eigenvalue_floor,
+            generator=gen,
+        )  # fmt: skip
+        floor = self.eigenvalue_floor * float(eigvals[0])
         self.num_floored = int((eigvals < floor).sum())
         if self.num_floored:
             warnings.warn(
-                f"NystromFeatures: {self.num_floored} of the {num_features} leading eigenvalues of "
-                f"the {n}x{n} Gram matrix are below {eigenvalue_floor:g} * lambda_1 and were "
-                "floored; those features are numerically degenerate (the paper's Assumption 3). "
-                "Use fewer features, more landmarks, a larger box or a smaller bandwidth.",
+                f"NystromFeatures: {self.num_floored} of the {self.num_features} leading "
+                f"eigenvalues of the {x.shape[0]}x{x.shape[0]} Gram matrix are below "
+                f"{self.eigenvalue_floor:g} * lambda_1 and were floored; those features are "
+                "numerically degenerate (the paper's Assumption 3). Use fewer features, more "
+                "landmarks, a larger box or a smaller bandwidth.",
                 UserWarning,
-                stacklevel=2,
+                stacklevel=stacklevel,
             )
         eigvals = eigvals.clamp_min(max(floor, torch.finfo(torch.float64).tiny))
-        self.register_buffer("landmarks", x.to(dtype))
-        self.register_buffer("eigenvalues", eigvals)
-        self.register_buffer("projection", (eigvecs / eigvals.sqrt()).to(dtype))
+        return x, eigvals, eigvecs / eigvals.sqrt()
+
+    @torch.no_grad()
+    def set_landmarks(self, landmarks: torch.Tensor) -> None:
+        """Rebuilds the features on new landmarks, in place: ``landmarks``, ``eigenvalues`` and
+        ``projection`` are overwritten (same shapes, so every module holding them, and a
+        compiled graph, sees the new ones), e.g. with points drawn from a replay buffer (the
+        data's own distribution as ``mu_nys``; what
+        :class:`~sdec_trl.training.SACTrainer` does with ``landmark_source="warmup"``).
+
+        Args:
+            landmarks (Tensor): ``[num_landmarks, obs_dim]`` kernel arguments (for
+                ``alpha = 0`` the points ``z = obs(f(s, a))`` themselves), finite.
+
+        Examples:
+            >>> import torch
+            >>> from sdec_trl import make_system
+            >>> from sdec_trl.transforms import NystromFeatures
+            >>> system = make_system("pendulum")
+            >>> features = NystromFeatures(system, 16, num_landmarks=32, seed=0)
+            >>> points = torch.randn(32, 3)
+            >>> features.set_landmarks(points)
+            >>> torch.equal(features.landmarks, points)
+            True
+            >>> rebuilt = NystromFeatures(system, 16, landmarks=points, seed=0)
+            >>> torch.equal(features.projection, rebuilt.projection)
+            True
+        """
+        x, _ = self._landmarks(None, landmarks, None, None, None)
+        if x.shape[0] != self.num_landmarks:
+            raise ValueError(
+                f"landmarks must have shape (num_landmarks, obs_dim) = ({self.num_landmarks}, "
+                f"{self.obs_dim}), got {tuple(x.shape)}."
+            )
+        x, eigvals, projection = self._build(x, self._generator())
+        self.landmarks.copy_(x)
+        self.eigenvalues.copy_(eigvals)
+        self.projection.copy_(projection)
+        self._sampling_box = None
+        self.landmark_distribution = "given"
 
     def _landmarks(self, num_landmarks, landmarks, distribution, box, gen):
         """``(landmarks, (low, high))`` with the box they were drawn from, or ``None``."""
