@@ -97,6 +97,12 @@ def test_nystrom_on_a_system_without_an_observation_box(user_module, tmp_path, c
     assert main([*args, *box]) == 0
     assert json.loads((run / "config.json").read_text())["landmark_low"] == [-3.0, -3.0]
     assert main(["eval", str(run), "--episodes", "2"]) == 0
+    # or the landmarks drawn from the warm-up frames: no box needed
+    warm = tmp_path / "nys_warmup"
+    args = ["train", "--system", spec, "--features", "nystrom", "--out", str(warm), *TINY]
+    with pytest.warns(UserWarning, match="were floored"):  # 200 frames of 4 short episodes
+        assert main([*args, "--landmark-source", "warmup"]) == 0
+    assert json.loads((warm / "config.json").read_text())["landmark_source"] == "warmup"
 
 
 def test_a_run_of_a_system_given_from_python_says_how_to_evaluate_it(user_module, tmp_path, capsys):

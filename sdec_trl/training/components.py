@@ -34,19 +34,21 @@ def make_features(config, system, num_features: int | None = None):
     }
     if config.features == "rff":
         return RandomFourierFeatures(system, m, **common)
+    n = config.num_landmarks or m
+    if getattr(config, "landmark_source", "box") == "warmup":
+        # placeholders, replaced by points of the warm-up frames before the first update
+        # (SACTrainer._landmarks_from_warmup): no box needed, nothing to warn about
+        gen = torch.Generator().manual_seed(config.seed + 1)
+        placeholder = torch.randn(n, system.obs_dim, generator=gen, dtype=torch.float64)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return NystromFeatures(system, m, landmarks=placeholder, **common)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        features = NystromFeatures(
-            system,
-            m,
-            num_landmarks=config.num_landmarks or m,
-            box=config.landmark_box,
-            **common,
-        )
+        features = NystromFeatures(system, m, num_landmarks=n, box=config.landmark_box, **common)
     for w in caught:
         warnings.warn(str(w.message), w.category, stacklevel=2)
-    if getattr(config, "landmark_source", "box") == "box":  # "warmup" redraws them later
-        _check_landmark_coverage(features, system, config.seed)
+    _check_landmark_coverage(features, system, config.seed)
     return features
 
 

@@ -199,7 +199,8 @@ class NystromFeatures(SpectralFeatures):
                 f"landmarks must have shape (num_landmarks, obs_dim) = ({self.num_landmarks}, "
                 f"{self.obs_dim}), got {tuple(x.shape)}."
             )
-        x, eigvals, projection = self._build(x, self._generator())
+        # stacklevel 4: past _build, this method and torch.no_grad's wrapper, to the caller
+        x, eigvals, projection = self._build(x, self._generator(), stacklevel=4)
         self.landmarks.copy_(x)
         self.eigenvalues.copy_(eigvals)
         self.projection.copy_(projection)
@@ -250,7 +251,9 @@ class NystromFeatures(SpectralFeatures):
                 raise ValueError(
                     f"system {self.system.name!r} defines no observation box: pass box=(low, high) "
                     "or landmarks (for a trainer: the config's landmark_low and landmark_high, "
-                    "--landmark-low ... --landmark-high ... on the command line)."
+                    "--landmark-low ... --landmark-high ... on the command line, or "
+                    "landmark_source='warmup', --landmark-source warmup, to draw them from the "
+                    "warm-up frames)."
                 )
             low, high = self.system.observation_low, self.system.observation_high
             what = f"system {self.system.name!r}'s observation box"
