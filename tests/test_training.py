@@ -425,6 +425,8 @@ def test_a_recipe_entry_for_one_noise_level_applies_at_that_level_only(monkeypat
         for sigma in (0.0, 1.0):
             config = recipes.make_config("sac", system="cartpole", sigma=sigma, features=features)
             assert config.actor_horizon == horizon
+            # and the Nystrom landmarks from the warm-up frames (finding 63)
+            assert config.landmark_source == ("warmup" if features == "nystrom" else "box")
 
 
 def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):

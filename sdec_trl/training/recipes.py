@@ -121,8 +121,16 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
         # Nystrom: the same (session 41, the rule set before its runs): on own seeds 3, 4
         # (sigma 0, 15k, eval seed 7, validation seed 8) chosen -678.6 / -679.3 against the
         # one-step actor's -723.4 / -711.1, last -735.1 / -744.3 against -878.7 / -902.9; on
-        # the protocol -764.7 / -749.9 (sigma 0 / 1) against -834.8 / -863.1 (finding 62)
-        "cartpole": {"rff": {"actor_horizon": 50}, "nystrom": {"actor_horizon": 50}},
+        # the protocol -764.7 / -749.9 (sigma 0 / 1) against -834.8 / -863.1 (finding 62).
+        # And its landmarks drawn from the warm-up frames (landmark_source; session 43, the
+        # rule set before its runs): the observation box's reproduce 38-47 % of the kernel at
+        # the visited points, these 92-99 % during training; on the same own seeds chosen
+        # -572.8 / -647.3 against -678.6 / -679.3, last -573.5 / -616.9 against -735.1 /
+        # -744.3: the evaluations now improve with training instead of falling (finding 63)
+        "cartpole": {
+            "rff": {"actor_horizon": 50},
+            "nystrom": {"actor_horizon": 50, "landmark_source": "warmup"},
+        },
         # random features and Nystrom: a regularising cost in the training reward (300 times
         # the LQR's extra weights: velocities, attitude, rate, thrust about the hover) and the
         # "near" failure region priced at -300. The drone's reward has no curvature in the
