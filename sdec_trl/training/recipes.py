@@ -124,9 +124,10 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
         # the protocol -764.7 / -749.9 (sigma 0 / 1) against -834.8 / -863.1 (finding 62).
         # And its landmarks drawn from the warm-up frames (landmark_source; session 43, the
         # rule set before its runs): the observation box's reproduce 38-47 % of the kernel at
-        # the visited points, these 92-99 % during training; on the same own seeds chosen
+        # the visited points, these 88-99 % during training; on the same own seeds chosen
         # -572.8 / -647.3 against -678.6 / -679.3, last -573.5 / -616.9 against -735.1 /
-        # -744.3: the evaluations now improve with training instead of falling (finding 63)
+        # -744.3: the evaluations now improve with training instead of falling; on the
+        # protocol -672.2 / -705.0 (sigma 0 / 1) against -764.7 / -749.9 (finding 63)
         "cartpole": {
             "rff": {"actor_horizon": 50},
             "nystrom": {"actor_horizon": 50, "landmark_source": "warmup"},
