@@ -248,7 +248,7 @@ def test_nystrom_set_landmarks_rebuilds_in_place_as_a_construction_on_them_would
     built = NystromFeatures(system, 24, landmarks=points, seed=3, dtype=torch.float64)
     for name in ("landmarks", "eigenvalues", "projection"):
         torch.testing.assert_close(getattr(nys, name), getattr(built, name), rtol=0, atol=0)
-    # the features now reproduce the kernel on the new landmarks (m < n: the top-24 part)
+    # and so the features themselves are the construction's
     z = points[:8]
     torch.testing.assert_close(nys.feature_map(z), built.feature_map(z), rtol=0, atol=0)
     assert nys.landmark_distribution == "given"

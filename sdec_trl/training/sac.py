@@ -373,7 +373,7 @@ class SACTrainer(RoundsTrainer):
         rows = self.replay_buffer[: len(self.replay_buffer)]
         z = features.next_point(rows.get("state"), rows.get("action"))
         if nystrom is not features:
-            z = torch.cat([z, z * features.signs.to(z.dtype)])
+            z = torch.cat([z, features.reflect(z)])
         gen = torch.Generator().manual_seed(self.config.seed + 5)
         pick = torch.randperm(z.shape[0], generator=gen)[: nystrom.num_landmarks]
         nystrom.set_landmarks(nystrom._kernel_argument(z[pick].double()))

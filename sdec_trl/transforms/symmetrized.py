@@ -92,9 +92,13 @@ class SymmetrizedFeatures(SpectralFeatures):
     def standardize(self, z: torch.Tensor) -> torch.Tensor:
         return self.inner.standardize(z)
 
+    def reflect(self, z: torch.Tensor) -> torch.Tensor:
+        """``D z``: the reflection of points ``z`` ``[*B, obs_dim]``."""
+        return z * self.signs.to(z.dtype)
+
     def feature_map(self, z: torch.Tensor) -> torch.Tensor:
         """``psi(z) + psi(D z)`` on points ``z`` of shape ``[*B, obs_dim]`` -> ``[*B, m]``."""
-        return self.inner.feature_map(z) + self.inner.feature_map(z * self.signs.to(z.dtype))
+        return self.inner.feature_map(z) + self.inner.feature_map(self.reflect(z))
 
     def coverage_box(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         return self.inner.coverage_box()
