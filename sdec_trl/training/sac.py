@@ -376,7 +376,7 @@ class SACTrainer(RoundsTrainer):
             z = torch.cat([z, features.reflect(z)])
         gen = torch.Generator().manual_seed(self.config.seed + 5)
         pick = torch.randperm(z.shape[0], generator=gen)[: nystrom.num_landmarks]
-        nystrom.set_landmarks(nystrom._kernel_argument(z[pick].double()))
+        nystrom.set_landmarks(nystrom.kernel_argument(z[pick].double()))
         self._sync_feature_buffers(to_loss=True)
         self._landmarks_pending = False
 

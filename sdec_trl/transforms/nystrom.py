@@ -287,11 +287,24 @@ class NystromFeatures(SpectralFeatures):
         kernel arguments ``x``, the share of the kernel the rank-``m`` truncation reproduces
         there: near 1 where the landmarks cover the points, near 0 far from all of them (their
         features are then nearly zero, whatever the box says)."""
-        phi = self.kernel_features(self._kernel_argument(z)).to(torch.float64)
+        phi = self.kernel_features(self.kernel_argument(z)).to(torch.float64)
         return {"kernel_captured": float(phi.pow(2).sum(-1).mean())}  # k_alpha(x, x) = 1
 
-    def _kernel_argument(self, z: torch.Tensor) -> torch.Tensor:
-        """The point ``x`` whose kernel features ``psi_nys(z)`` scales: ``z / (1 - alpha^2)``."""
+    def kernel_argument(self, z: torch.Tensor) -> torch.Tensor:
+        """The point ``x = z / (1 - alpha^2)`` at which ``psi_nys(z)`` evaluates the kernel
+        features ``varphi`` (eq. ``alg_phi_nystrom_defn``; ``x = z`` for ``alpha = 0``): the
+        coordinates the landmarks live in, so points ``z = obs(f(s, a))`` become landmarks as
+        ``set_landmarks(kernel_argument(z))``.
+
+        Examples:
+            >>> import torch
+            >>> from sdec_trl import make_system
+            >>> from sdec_trl.transforms import NystromFeatures
+            >>> system = make_system("pendulum")
+            >>> features = NystromFeatures(system, 4, num_landmarks=8, alpha=0.5, seed=0)
+            >>> features.kernel_argument(torch.full((1, 3), 0.75))
+            tensor([[1., 1., 1.]])
+        """
         return z if self.alpha == 0.0 else z * (1.0 / (1.0 - self.alpha**2))
 
     def gram(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -311,7 +324,7 @@ class NystromFeatures(SpectralFeatures):
 
     def feature_map(self, z: torch.Tensor) -> torch.Tensor:
         """``psi_nys(z)`` of eq. ``alg_phi_nystrom_defn``: ``[*B, obs_dim] -> [*B, m]``."""
-        psi = self.kernel_features(self._kernel_argument(z))
+        psi = self.kernel_features(self.kernel_argument(z))
         if self.alpha == 0.0:
             return psi
         scale = feature_scale(self.standardize(z.to(psi.dtype)), self.alpha, self.bandwidth)
