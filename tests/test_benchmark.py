@@ -91,6 +91,39 @@ def test_a_partial_trained_trial_resumes_from_its_checkpoint(tmp_path):
     assert again["skipped"] and again["final_mean"] == record["final_mean"]
 
 
+def test_the_restarts_of_a_trial_train_side_by_side_and_are_read_back(tmp_path):
+    from sdec_trl.benchmark import run_benchmark
+    from sdec_trl.benchmark.runner import trial_config, trial_restarts
+    from sdec_trl.training.restarts import RestartsTrainer
+
+    over = {"*": {"restarts": 2, "validation_seed": 5, "total_steps": 600, "eval_every": 300}}
+    (trial,) = build_grid(
+        "smoke", methods=["sdec-rff"], sigmas=[0], studies=["table"], overrides=over
+    )
+    assert trial_restarts(trial) == 2
+    assert trial_restarts(next(t for t in build_grid("smoke") if not t.trained)) == 1
+    lines = []
+    (record,) = run_benchmark([trial], tmp_path, workers=2, progress=False, echo=lines.append)
+    assert record["status"] == "done" and record["frames"] == 2 * 600, record
+    # one task per restart, then the trial's own, which read them back (nothing trained twice)
+    assert sum(" restart " in line for line in lines) == 2 and len(lines) == 3, lines
+    folder = tmp_path / "runs" / trial.name
+    for j in (0, 1):
+        logged = _rows(
+            folder / f"restart_{j}" / "logs" / "scalars" / "eval" / "return_mean.csv",
+            ("frames", "mean"),
+        )
+        assert len(logged) == 2 and int(logged[-1]["frames"]) == 600  # each trained once
+    side_by_side = list(csv.DictReader(io.StringIO((folder / "restarts.csv").read_text())))
+    # the same runs and the same choice as one process training them one after another
+    summary = RestartsTrainer(trial_config(trial), tmp_path / "one_process", progress=False).train()
+    for row, alone in zip(side_by_side, summary["restarts"], strict=True):
+        assert int(row["seed"]) == alone["seed"]
+        assert float(row["validation_mean"]) == pytest.approx(alone["validation_mean"], abs=1e-9)
+        assert (row["deployed"] == "True") == alone["deployed"]
+    assert record["selected_mean"] == pytest.approx(summary["best"]["mean"], abs=1e-9)
+
+
 def _rows(path, names):
     return [dict(zip(names, row)) for row in csv.reader(io.StringIO(path.read_text()))]
 

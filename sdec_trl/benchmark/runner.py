@@ -7,6 +7,9 @@ from its checkpoint when the folder holds a partial run), a controller writes th
 the mark of a finished trial that a restarted benchmark skips. :func:`run_benchmark` sends the
 unfinished trials to Ray (a local instance with one single-threaded worker per core, or the
 cluster at ``address``), reports each as it finishes and never lets one failure stop the others.
+A trial whose configuration trains restarts sends each restart to a worker of its own
+(:func:`run_restart`) and then reads them back (:func:`run_trial`), so its restarts run side by
+side instead of one after another.
 """
 
 from __future__ import annotations
@@ -25,7 +28,16 @@ import torch
 
 from sdec_trl.benchmark.grid import TRAINED_METHODS, Trial
 
-__all__ = ["RAY_MISSING", "BenchmarkTerminated", "run_benchmark", "run_trial", "trial_folder"]
+__all__ = [
+    "RAY_MISSING",
+    "BenchmarkTerminated",
+    "run_benchmark",
+    "run_restart",
+    "run_trial",
+    "trial_config",
+    "trial_folder",
+    "trial_restarts",
+]
 
 RAY_MISSING = (
     "sdec-trl benchmark runs its trials on Ray, which is not installed: "
@@ -101,21 +113,59 @@ def run_trial(trial: Trial, root: str | Path) -> dict[str, Any]:
     return {**record, "skipped": False}
 
 
-def _train(trial: Trial, folder: Path) -> dict[str, Any]:
+def trial_config(trial: Trial):
+    """The training configuration of a trained trial: its method's recipe for the trial's
+    system and sigma, with the trial's seed and settings, one thread."""
     from sdec_trl.training.recipes import make_config
-    from sdec_trl.training.registry import make_trainer
 
     algo, defining = TRAINED_METHODS[trial.method]
-    settings = {**defining, **trial.options()}
-    config = make_config(
+    return make_config(
         algo,
         system=trial.system,
         sigma=trial.sigma,
         seed=trial.seed,
         threads=1,
         eval_episodes=trial.eval_episodes,
-        **settings,
+        **{**defining, **trial.options()},
     )
+
+
+def trial_restarts(trial: Trial) -> int:
+    """How many restarts the trial's configuration trains (1 for a controller, and for a
+    configuration that cannot be built: its trial then fails with the reason)."""
+    if not trial.trained:
+        return 1
+    try:
+        return int(getattr(trial_config(trial), "restarts", 1))
+    except Exception:
+        return 1
+
+
+def run_restart(trial: Trial, root: str | Path, index: int) -> dict[str, Any]:
+    """Trains (or finishes, or reads back) restart ``index`` of a trained trial with
+    restarts, alone (:func:`~sdec_trl.training.restarts.train_restart`), in its trial folder;
+    :func:`run_trial` afterwards reads the restarts back and chooses. Returns a record with
+    ``status``, ``restart``, ``validation_mean`` (its chosen checkpoint's) and ``wall_s``."""
+    from sdec_trl.training.restarts import train_restart
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    summary = train_restart(trial_config(trial), trial_folder(root, trial), index)
+    return {
+        **trial.to_dict(),
+        "status": "done",
+        "restart": index,
+        "validation_mean": (summary["best"] or {}).get("validation_mean", float("nan")),
+        "run_dir": str(trial_folder(root, trial)),
+        "wall_s": time.perf_counter() - t0,
+        "skipped": False,
+    }
+
+
+def _train(trial: Trial, folder: Path) -> dict[str, Any]:
+    from sdec_trl.training.registry import make_trainer
+
+    config = trial_config(trial)
     resume = (folder / "config.json").exists()
     trainer = make_trainer(config, folder, resume=resume, progress=False)
     # the seconds trained before this launch: a resumed run's, or the restarts a folder of
@@ -172,12 +222,13 @@ def _control(trial: Trial, folder: Path) -> dict[str, Any]:
     }
 
 
-def _run_safely(trial: Trial, root: str) -> dict[str, Any]:
-    """:func:`run_trial`, with a failure returned as a record (``status = "failed"``)."""
+def _run_safely(trial: Trial, root: str, restart: int | None = None) -> dict[str, Any]:
+    """:func:`run_trial` (or with ``restart``, :func:`run_restart`), with a failure returned
+    as a record (``status = "failed"``)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     t0 = time.perf_counter()
     try:
-        return run_trial(trial, root)
+        return run_trial(trial, root) if restart is None else run_restart(trial, root, restart)
     except BaseException as err:
         first = str(err).strip().splitlines()[0] if str(err).strip() else ""
         return {
@@ -193,6 +244,10 @@ def _run_safely(trial: Trial, root: str) -> dict[str, Any]:
 
 def _summary_line(record: dict[str, Any]) -> str:
     head = f"{record['system']} sigma={record['sigma']:g} {record['method']} seed={record['seed']}"
+    if record.get("restart") is not None:
+        head = f"{head} restart {record['restart']}"
+        if record["status"] == "done":
+            return f"{head}: validation {record['validation_mean']:.2f}, {record['wall_s']:.0f} s"
     if record["status"] == "pending":
         return f"pending {head}"
     if record["status"] != "done":
@@ -290,13 +345,24 @@ def run_benchmark(
                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}},
             )
         task = ray.remote(num_cpus=1, max_retries=0)(_run_safely)
-        pending = {task.remote(trials[i], str(root)): i for i in todo}
+        # a trial with restarts is one task per restart, side by side, then the trial's own
+        # task, which reads them back and chooses (seconds); any other trial is one task
+        pending: dict[Any, tuple[int, int | None]] = {}
+        restarts_left: dict[int, int] = {}
+        for i in todo:
+            count = trial_restarts(trials[i])
+            if count > 1:
+                restarts_left[i] = count
+                for j in range(count):
+                    pending[task.remote(trials[i], str(root), j)] = (i, j)
+            else:
+                pending[task.remote(trials[i], str(root))] = (i, None)
         with contextlib.ExitStack() as stack:
             stack.callback(_stop, ray, pending, started_here)
             stack.enter_context(_sigterm_interrupts())
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1)
-                i = pending.pop(ready[0])
+                i, restart = pending.pop(ready[0])
                 try:
                     record = ray.get(ready[0])
                 except Exception as err:  # the worker itself died (killed, out of memory)
@@ -307,7 +373,21 @@ def run_benchmark(
                         "run_dir": str(trial_folder(root, trials[i])),
                         "wall_s": float("nan"),
                         "skipped": False,
+                        "restart": restart,
                     }
+                if restart is not None:
+                    say(_summary_line(record))
+                    if i in records:  # the trial failed already (another of its restarts)
+                        continue
+                    if record["status"] != "done":
+                        record.pop("restart")
+                        record["error"] = f"restart {restart}: {record['error']}"
+                    else:
+                        restarts_left[i] -= 1
+                        if restarts_left[i]:
+                            continue
+                        pending[task.remote(trials[i], str(root))] = (i, None)
+                        continue
                 records[i] = record
                 say(_summary_line(record))
                 if bar is not None:

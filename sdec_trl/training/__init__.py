@@ -16,7 +16,7 @@ from sdec_trl.training.config import (
 from sdec_trl.training.dkuc import DKUCTrainer, make_dkuc_components
 from sdec_trl.training.npg import NPGTrainer, make_npg_components
 from sdec_trl.training.registry import ALGORITHMS, get_algorithm, load_run_policy, make_trainer
-from sdec_trl.training.restarts import RestartsTrainer, restart_seed
+from sdec_trl.training.restarts import RestartsTrainer, restart_seed, train_restart
 from sdec_trl.training.run import RunDirectory, append_evaluation_row, read_scalar
 from sdec_trl.training.sac import SACTrainer, make_sac_components
 from sdec_trl.training.trainer import Trainer, TrainingDivergedError
@@ -47,4 +47,5 @@ __all__ = [
     "make_trainer",
     "read_scalar",
     "restart_seed",
+    "train_restart",
 ]

@@ -22,9 +22,11 @@ Layout of ``RUN_DIR`` (besides the marker and ``config.json`` of every run folde
     best.pt                         the chosen restart's ``best.pt``: the deployed policy
                                     (``sdec-trl eval RUN_DIR`` evaluates it)
 
-The restarts run one after another in the process that trains them (a benchmark spreads its
-trials over Ray workers; each trial's restarts run in its worker). A stopped run resumes where
-it stopped: finished restarts are read back, the interrupted one resumes from its checkpoint.
+:meth:`RestartsTrainer.train` runs the restarts one after another in its process;
+:func:`train_restart` trains one of them alone, so that they can run side by side (the
+benchmark sends each restart to a Ray worker of its own, then reads them back with a
+:class:`RestartsTrainer`). A stopped run resumes where it stopped: finished restarts are read
+back, an interrupted one resumes from its checkpoint.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ __all__ = [
     "restart_folder",
     "restart_index",
     "restart_seed",
+    "train_restart",
 ]
 
 RESTARTS_FILE = "restarts.csv"
@@ -105,6 +108,65 @@ def restart_index(config: TrainConfig, seed: int) -> int:
         f"seed {seed} is not the seed of any of the {config.restarts} restarts of seed "
         f"{config.seed}."
     )
+
+
+def _restart_trainer(config, run_dir, index, *, overwrite=False, progress=True, system=None):
+    """The algorithm's trainer of restart ``index`` in ``run_dir/restart_index``: a restart
+    folder already holding a run resumes (its configuration is checked against the
+    restart's), unless ``overwrite`` replaces it."""
+    from sdec_trl.training.registry import get_algorithm
+
+    folder = RunDirectory(restart_folder(run_dir, index))
+    held = folder.path.is_dir() and folder.is_run()
+    return get_algorithm(config.algo).trainer_class(
+        restart_config(config, index),
+        folder.path,
+        resume=held and not overwrite,
+        overwrite=held and overwrite,
+        progress=progress,
+        **({} if system is None else {"system": system}),
+    )
+
+
+def train_restart(
+    config: TrainConfig, run_dir: str | Path, index: int, *, progress: bool = False, system=None
+) -> dict[str, Any]:
+    """Trains (or finishes, or reads back) restart ``index`` of the run of ``config`` in
+    ``run_dir`` on its own: it writes ``run_dir/restart_index`` and nothing else, so the
+    restarts of one run can train at the same time in separate processes (the benchmark sends
+    each to a Ray worker of its own); a :class:`RestartsTrainer` on ``run_dir`` then reads
+    them back, chooses and writes ``restarts.csv`` and ``best.pt``. The restart is the same
+    run as the one :meth:`RestartsTrainer.train` trains. Returns the restart's summary.
+
+    Args:
+        config (TrainConfig): the run's configuration (``restarts >= 2``).
+        run_dir (str or Path): the run's folder.
+        index (int): which restart, ``0 <= index < config.restarts``.
+        progress (bool, optional): the restart's progress bar.
+        system (ControlSystem, optional): a user's system (as for a Trainer).
+
+    Examples:
+        >>> import tempfile
+        >>> from sdec_trl.training import SACConfig
+        >>> config = SACConfig(system="pendulum", total_steps=200, warmup_steps=100,
+        ...     num_envs=4, eval_every=200, eval_episodes=2, num_features=16, batch_size=16,
+        ...     threads=1, compile=False, validation_seed=5, restarts=2)
+        >>> folder = tempfile.mkdtemp()
+        >>> alone = [train_restart(config, folder, j)["best"]["validation_mean"] for j in (0, 1)]
+        >>> summary = RestartsTrainer(config, folder, progress=False).train()  # reads them back
+        >>> [row["validation_mean"] for row in summary["restarts"]] == alone
+        True
+    """
+    if config.restarts < 2:
+        raise ValueError(
+            f"train_restart needs a configuration with restarts >= 2, got {config.restarts}."
+        )
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < config.restarts:
+        raise ValueError(
+            f"index must be an integer in [0, {config.restarts}) (restarts = "
+            f"{config.restarts}), got {index!r}."
+        )
+    return _restart_trainer(config, run_dir, index, progress=progress, system=system).train()
 
 
 class RestartsTrainer:
@@ -180,17 +242,13 @@ class RestartsTrainer:
 
     # ------------------------------------------------------------------ restarts
     def _trainer(self, index: int):
-        folder = RunDirectory(restart_folder(self.run.path, index))
-        held = folder.path.is_dir() and folder.is_run()
-        # a restart folder of ours resumes (its configuration is checked against the
-        # restart's), unless the whole run is being replaced
-        return self.algorithm.trainer_class(
-            restart_config(self.config, index),
-            folder.path,
-            resume=held and not self.overwrite,
-            overwrite=held and self.overwrite,
+        return _restart_trainer(
+            self.config,
+            self.run.path,
+            index,
+            overwrite=self.overwrite,
             progress=self.progress,
-            **({} if self.system is None else {"system": self.system}),
+            system=self.system,
         )
 
     def _logged_elapsed(self, index: int) -> float:
