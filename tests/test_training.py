@@ -438,6 +438,10 @@ def test_recipes_that_deploy_the_best_of_three_restarts(tmp_path):
         assert (config.restarts, config.validation_seed) == (3, 7)  # finding 52
         nystrom = make_config("sac", system="quadrotor2d", features="nystrom", sigma=sigma)
         assert (nystrom.restarts, nystrom.validation_seed) == (3, 7)  # findings 53, 54
+        # the pendubot's Nystrom landmarks from the warm-up frames at sigma 1 only (finding 64)
+        pendubot = make_config("sac", system="pendubot", sigma=sigma, features="nystrom")
+        assert (pendubot.restarts, pendubot.symmetry) == (3, True)
+        assert pendubot.landmark_source == ("warmup" if sigma == 1.0 else "box")
         assert nystrom.symmetry is (sigma == 1.0)  # finding 56
         assert nystrom.landmark_low is not None  # the kind's own entry still applies
     mlp = make_config("sac", system="quadrotor2d", features="mlp")
