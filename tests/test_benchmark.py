@@ -124,6 +124,29 @@ def test_the_restarts_of_a_trial_train_side_by_side_and_are_read_back(tmp_path):
     assert record["selected_mean"] == pytest.approx(summary["best"]["mean"], abs=1e-9)
 
 
+def test_a_failing_restart_fails_its_trial_and_the_other_restarts_finish(tmp_path):
+    from sdec_trl.benchmark import run_benchmark
+
+    over = {"*": {"restarts": 2, "validation_seed": 5, "total_steps": 600, "eval_every": 600}}
+    (trial,) = build_grid(
+        "smoke", methods=["sdec-rff"], sigmas=[0], studies=["table"], overrides=over
+    )
+    # restart 1's folder holds a run of other settings, which no restart may resume
+    foreign = tmp_path / "runs" / trial.name / "restart_1"
+    foreign.mkdir(parents=True)
+    (foreign / "config.json").write_text("{}")
+    lines = []
+    (record,) = run_benchmark([trial], tmp_path, workers=2, progress=False, echo=lines.append)
+    assert record["status"] == "failed" and "restart" not in record
+    assert record["error"].startswith("restart 1: ValueError: "), record
+    assert any(line.startswith("FAILED") and "restart 1" in line for line in lines), lines
+    # restart 0 trained all the same (a later benchmark keeps it), no choice was written
+    folder = tmp_path / "runs" / trial.name
+    assert (folder / "restart_0" / "best.pt").exists()
+    assert not (folder / "trial.json").exists() and not (folder / "restarts.csv").exists()
+    assert (foreign / "config.json").read_text() == "{}"
+
+
 def _rows(path, names):
     return [dict(zip(names, row)) for row in csv.reader(io.StringIO(path.read_text()))]
 

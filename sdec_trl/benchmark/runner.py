@@ -239,6 +239,7 @@ def _run_safely(trial: Trial, root: str, restart: int | None = None) -> dict[str
             "run_dir": str(trial_folder(root, trial)),
             "wall_s": time.perf_counter() - t0,
             "skipped": False,
+            **({} if restart is None else {"restart": restart}),
         }
 
 
@@ -380,7 +381,7 @@ def run_benchmark(
                     if i in records:  # the trial failed already (another of its restarts)
                         continue
                     if record["status"] != "done":
-                        record.pop("restart")
+                        record = {k: v for k, v in record.items() if k != "restart"}
                         record["error"] = f"restart {restart}: {record['error']}"
                     else:
                         restarts_left[i] -= 1
