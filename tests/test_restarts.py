@@ -15,6 +15,7 @@ from sdec_trl.training.restarts import (
     restart_folder,
     restart_index,
     restart_seed,
+    train_restart,
 )
 from tests.test_training import tiny
 
@@ -48,6 +49,11 @@ def test_the_restart_count_is_checked_at_construction():
         SACConfig(restarts=2)
     with pytest.raises(ValueError, match="RestartsTrainer needs restarts >= 2"):
         RestartsTrainer(tiny(validation_seed=5), "unused", progress=False)
+    with pytest.raises(ValueError, match="train_restart needs a configuration with restarts >= 2"):
+        train_restart(tiny(validation_seed=5), "unused", 0)
+    for index in (2, -1, 1.0, True):
+        with pytest.raises(ValueError, match=r"index must be an integer in \[0, 2\)"):
+            train_restart(tiny(validation_seed=5, restarts=2), "unused", index)
 
 
 def test_the_restart_best_on_validation_starts_is_deployed(tmp_path, monkeypatch):
