@@ -529,6 +529,13 @@ def test_landmarks_from_the_warmup_are_refused_where_they_cannot_be_drawn():
         )  # fmt: skip
     with pytest.raises(ValueError, match="raise warmup_steps to at least 512"):
         SACConfig(features="nystrom", num_features=512, warmup_steps=300, landmark_source="warmup")
+    from sdec_trl.training.components import warmup_landmarks
+
+    system = make_system("cartpole")
+    features = NystromFeatures(system, 8, num_landmarks=16, seed=0)
+    state = system.sample_initial_state(15, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="needs at least num_landmarks = 16 points, got 15"):
+        warmup_landmarks(features, state, torch.zeros(15, 1), seed=0)
 
 
 def test_the_drones_nystrom_recipe_draws_landmarks_that_cover_the_hover():

@@ -8,7 +8,7 @@ import torch
 
 from sdec_trl.transforms import NystromFeatures, RandomFourierFeatures
 
-__all__ = ["make_features"]
+__all__ = ["make_features", "warmup_landmarks"]
 
 #: below this share of the kernel at a system's initial states (``kernel_captured``), Nystrom
 #: landmarks miss the region the policy starts in (the drone's observation box: 0.02; every
@@ -50,6 +50,36 @@ def make_features(config, system, num_features: int | None = None):
         warnings.warn(str(w.message), w.category, stacklevel=2)
     _check_landmark_coverage(features, system, config.seed)
     return features
+
+
+@torch.no_grad()
+def warmup_landmarks(features, state: torch.Tensor, action: torch.Tensor, seed: int):
+    """Landmarks for ``landmark_source="warmup"``: ``num_landmarks`` of the points
+    ``z = obs(f(s, a))`` of the frames ``(state, action)`` drawn uniformly without replacement
+    (with a :class:`~sdec_trl.transforms.SymmetrizedFeatures`, the points' reflections ``D z``
+    join the pool: the symmetrized features evaluate the landmarks' kernel at ``z`` and
+    ``D z``), as kernel arguments, for ``NystromFeatures.set_landmarks``.
+
+    Args:
+        features: the critic's features (Nystrom, or symmetrized Nystrom).
+        state, action: ``[N, state_dim]``, ``[N, action_dim]`` frames (the warm-up's).
+        seed (int): seed of the draw.
+
+    Returns:
+        ``(nystrom, landmarks)``: the Nystrom transform to rebuild and its new landmarks.
+    """
+    nystrom = getattr(features, "inner", features)
+    z = features.next_point(state, action)
+    if nystrom is not features:
+        z = torch.cat([z, features.reflect(z)])
+    if z.shape[0] < nystrom.num_landmarks:
+        raise ValueError(
+            f"warmup_landmarks needs at least num_landmarks = {nystrom.num_landmarks} points, "
+            f"got {z.shape[0]}."
+        )
+    gen = torch.Generator().manual_seed(seed)
+    pick = torch.randperm(z.shape[0], generator=gen)[: nystrom.num_landmarks]
+    return nystrom, nystrom.kernel_argument(z[pick].double())
 
 
 def _check_landmark_coverage(features, system, seed: int, samples: int = 1024) -> None:

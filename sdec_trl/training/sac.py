@@ -37,7 +37,7 @@ from sdec_trl.losses import SpectralSACLoss
 from sdec_trl.modules import MLPCritic, SpectralCritic, TanhNormalPolicy, make_actor
 from sdec_trl.systems import make_system
 from sdec_trl.training.checkpoint import load_replay_buffer_state, replay_buffer_state
-from sdec_trl.training.components import make_features
+from sdec_trl.training.components import make_features, warmup_landmarks
 from sdec_trl.training.config import SACConfig
 from sdec_trl.training.fused_update import FusedUpdate
 from sdec_trl.training.registry import Algorithm, register_algorithm
@@ -361,22 +361,19 @@ class SACTrainer(RoundsTrainer):
 
     @torch.no_grad()
     def _landmarks_from_warmup(self) -> None:
-        """``landmark_source="warmup"``: ``num_landmarks`` points ``obs(f(s, a))`` of the
-        replay buffer (the warm-up frames: this runs once, when the warm-up ends) drawn without
-        replacement, with their reflections in the pool under ``symmetry`` (the symmetrized
-        features evaluate the landmarks' kernel at ``z`` and ``D z``), become the Nystrom
-        landmarks (:meth:`~sdec_trl.transforms.NystromFeatures.set_landmarks`); the loss's
-        copies of the feature buffers (its critic and target parameters) are overwritten
-        with them."""
-        features = self.critic.module.features
-        nystrom = getattr(features, "inner", features)
+        """``landmark_source="warmup"``: :func:`~sdec_trl.training.components.warmup_landmarks`
+        of the replay buffer's frames (the warm-up's: this runs once, when the warm-up ends)
+        become the Nystrom landmarks
+        (:meth:`~sdec_trl.transforms.NystromFeatures.set_landmarks`); the loss's copies of the
+        feature buffers (its critic and target parameters) are overwritten with them."""
         rows = self.replay_buffer[: len(self.replay_buffer)]
-        z = features.next_point(rows.get("state"), rows.get("action"))
-        if nystrom is not features:
-            z = torch.cat([z, features.reflect(z)])
-        gen = torch.Generator().manual_seed(self.config.seed + 5)
-        pick = torch.randperm(z.shape[0], generator=gen)[: nystrom.num_landmarks]
-        nystrom.set_landmarks(nystrom.kernel_argument(z[pick].double()))
+        nystrom, landmarks = warmup_landmarks(
+            self.critic.module.features,
+            rows.get("state"),
+            rows.get("action"),
+            seed=self.config.seed + 5,
+        )
+        nystrom.set_landmarks(landmarks)
         self._sync_feature_buffers(to_loss=True)
         self._landmarks_pending = False
 
