@@ -69,6 +69,11 @@ def capture(run_dir: Path, points: int, seed: int) -> list[str]:
     checkpoint = load_checkpoint_file(run_dir / "checkpoint.pt")
     rows = checkpoint["algo"]["replay_buffer"]["rows"]
     frames = int(checkpoint["frames"])
+    if frames > rows.shape[0]:
+        raise SystemExit(
+            f"{run_dir}: the replay buffer holds {rows.shape[0]} of the run's {frames} frames "
+            "(it wrapped): its first rows are not the warm-up's."
+        )
     state, action = rows["state"][:frames], rows["action"][:frames]
     warmup = config.warmup_steps
     gen = torch.Generator().manual_seed(seed)

@@ -138,7 +138,8 @@ def test_a_failing_restart_fails_its_trial_and_the_other_restarts_finish(tmp_pat
     lines = []
     (record,) = run_benchmark([trial], tmp_path, workers=2, progress=False, echo=lines.append)
     assert record["status"] == "failed" and "restart" not in record
-    assert record["error"].startswith("restart 1: ValueError: "), record
+    assert record["error"].startswith("restart 1: ValueError: the checkpoint in "), record
+    assert "comes from another configuration" in record["error"], record
     assert any(line.startswith("FAILED") and "restart 1" in line for line in lines), lines
     # restart 0 trained all the same (a later benchmark keeps it), no choice was written
     folder = tmp_path / "runs" / trial.name
