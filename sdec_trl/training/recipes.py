@@ -111,7 +111,10 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
             # the cart-pole's; session 44, the rule set before its runs): on own seeds 3, 4
             # (eval seed 7, validation seed 8, 50k, one run) chosen -9.88 / -9.15 against the
             # box's -9.66 / -10.78; on the protocol worse, -9.75 against the box's -9.02 (finding
-            # 64: the box already covered 90-93 % of the kernel there); sigma 0 keeps the box
+            # 64: the box already covered 90-93 % of the kernel there); kept on own seeds 3-6
+            # (session 45, a rule set before seeds 5, 6 ran): mean chosen -10.30 against the
+            # box's -10.61, two seeds better and two worse, within noise (finding 65); sigma 0
+            # keeps the box
             ("nystrom", 1.0): dict(_BEST_OF_THREE, landmark_source="warmup"),
         },
         # random features: the actor's loss through 50 steps of the model before the critic
