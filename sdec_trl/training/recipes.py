@@ -135,7 +135,11 @@ RECIPES: dict[str, dict[str, dict[str | tuple[str, float], dict[str, Any]]]] = {
         # the visited points, these 88-99 % during training; on the same own seeds chosen
         # -572.8 / -647.3 against -678.6 / -679.3, last -573.5 / -616.9 against -735.1 /
         # -744.3: the evaluations now improve with training instead of falling; on the
-        # protocol -672.2 / -705.0 (sigma 0 / 1) against -764.7 / -749.9 (finding 63)
+        # protocol -672.2 / -705.0 (sigma 0 / 1) against -764.7 / -749.9 (finding 63).
+        # The budget (not a recipe setting: the benchmark's total_steps) is 30k for both kinds
+        # since session 45, on the same own seeds: chosen -565.8 / -590.4 (Nystrom / random
+        # features) against -610.1 / -651.4 at 15k; the protocol at 30k not run yet (findings
+        # 66, 67)
         "cartpole": {
             "rff": {"actor_horizon": 50},
             "nystrom": {"actor_horizon": 50, "landmark_source": "warmup"},
